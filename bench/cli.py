@@ -1,0 +1,235 @@
+"""Thin argparse front: parse, build configs, call runner / report / list / serve / preview."""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import sys
+
+from bench.errors import BenchError
+
+
+def parse_value(v: str):
+    low = v.lower()
+    if low in ("true", "false"):
+        return low == "true"
+    for cast in (int, float):
+        try:
+            return cast(v)
+        except ValueError:
+            pass
+    return v
+
+
+def parse_kv(text: str, what: str) -> dict:
+    out = {}
+    for part in filter(None, text.split(",")):
+        k, sep, v = part.partition("=")
+        if not sep or not k.strip():
+            raise BenchError(f"Malformed {what} {text!r}: expected key=value[,key=value...]")
+        out[k.strip()] = parse_value(v.strip())
+    return out
+
+
+def parse_perturb(text: str) -> tuple[str, dict]:
+    from perturbations import PERTURBATIONS
+
+    name, _, rest = text.partition(":")
+    cls = PERTURBATIONS.get(name.strip())
+    try:
+        params = parse_kv(rest, f"--perturb {name}")
+    except BenchError:
+        raise BenchError(f"Malformed --perturb {text!r}: expected {name}:key=value[,key=value]; "
+                         f"valid keys for {name}: {', '.join(sorted(cls.params_schema))}") from None
+    cls(**params)
+    return name.strip(), params
+
+
+def int_list(text: str, what: str) -> tuple[int, ...]:
+    try:
+        out = []
+        for part in text.split(","):
+            if "-" in part.strip()[1:]:
+                a, b = part.split("-", 1)
+                out.extend(range(int(a), int(b) + 1))
+            else:
+                out.append(int(part))
+        return tuple(out)
+    except ValueError:
+        raise BenchError(f"{what} must be comma-separated integers (or ranges a-b), got {text!r}") from None
+
+
+def policy_names_help() -> str:
+    from policies import POLICIES
+
+    return ", ".join(POLICIES.names())
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="bench", description="LIBERO / LIBERO-Plus benchmark harness")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+
+    r = sub.add_parser("run", help="run a sweep (resumes an existing run dir)")
+    r.add_argument("--policy", required=True, help=f"one of: {policy_names_help()}")
+    r.add_argument("--suite", required=True, help="libero_spatial, libero_object, libero_goal, "
+                   "libero_10 (libero_long), libero_90, libero_plus, libero_plus_sweep")
+    r.add_argument("--seeds", type=int, default=1, help="number of seeds (42, 43, ...)")
+    r.add_argument("--seed-list", help="explicit seeds, e.g. 42,43 (overrides --seeds)")
+    r.add_argument("--tasks", help="task ids, e.g. 0,3 or 0-4")
+    r.add_argument("--episodes-per-task", type=int, default=50)
+    r.add_argument("--protocol", help="openpi or fastwam (default: the policy's own)")
+    r.add_argument("--max-steps", type=int)
+    r.add_argument("--wait-steps", type=int)
+    r.add_argument("--replan-steps", type=int)
+    r.add_argument("--image-size", type=int)
+    r.add_argument("--perturb", action="append", default=[], metavar="NAME:K=V,...")
+    r.add_argument("--policy-arg", action="append", default=[], metavar="K=V")
+    for flag in ("--checkpoint", "--stats", "--device", "--dtype", "--url"):
+        r.add_argument(flag, help="passed to the policy")
+    r.add_argument("--out", help="run dir (default results/<policy>_<suite>_<timestamp>)")
+    r.add_argument("--workers", type=int, default=1)
+    r.add_argument("--envs-per-worker", type=int, default=1)
+    r.add_argument("--retries", type=int, default=2, help="retries of an infra error per episode")
+    r.add_argument("--episode-timeout", type=float, default=3600.0, help="watchdog, seconds")
+    r.add_argument("--retry-errors", action="store_true", help="rerun keys whose row is an error")
+    r.add_argument("--video", action="store_true", help="one mp4 per episode")
+    r.add_argument("--hard-reset", action="store_true", help="robosuite hard reset (slow)")
+    r.add_argument("--executor", choices=["local", "ray"], default="local")
+    r.add_argument("--ray-address")
+    r.add_argument("--quiet", action="store_true")
+    _add_liberoplus_args(r)
+
+    rep = sub.add_parser("report", help="tables from one or more run dirs")
+    rep.add_argument("paths", nargs="+")
+    rep.add_argument("--format", choices=["md", "csv", "json"], default="md")
+    rep.add_argument("--detail", action="store_true")
+    rep.add_argument("--compare", nargs=2, metavar=("A", "B"))
+    rep.add_argument("--reference", choices=["paper"])
+
+    ls = sub.add_parser("list", help="list policies, suites, perturbations or a plan")
+    ls.add_argument("--policies", action="store_true")
+    ls.add_argument("--perturbations", action="store_true")
+    ls.add_argument("--suite")
+    _add_liberoplus_args(ls)
+    return ap
+
+
+def _add_liberoplus_args(p) -> None:
+    p.add_argument("--dimensions", help="libero_plus: comma-separated dimensions")
+    p.add_argument("--task-suites", help="libero_plus: comma-separated LIBERO suites")
+    p.add_argument("--difficulty", help="libero_plus: difficulty levels, e.g. 1-3 (needs --classification)")
+    p.add_argument("--limit", type=int)
+    p.add_argument("--sample", type=int, help="libero_plus: stratified seeded subset of N")
+    p.add_argument("--classification", help="upstream task_classification.json")
+    p.add_argument("--liberoplus-assets", help="dir of upstream LIBERO-Plus assets.zip content")
+    p.add_argument("--prompt-source", choices=["clean", "official"], default="clean")
+    p.add_argument("--levels", help="libero_plus_sweep: levels, e.g. 1-5")
+    p.add_argument("--episodes-per-level", type=int, default=1)
+
+
+def liberoplus_extra(a) -> dict:
+    keys = ("dimensions", "task_suites", "difficulty", "limit", "sample", "classification",
+            "liberoplus_assets", "prompt_source", "levels", "episodes_per_level")
+    return {k: getattr(a, k) for k in keys if getattr(a, k, None) not in (None, "clean")}
+
+
+def cmd_run(a) -> int:
+    from bench.plan import DEFAULT_SEED, RunConfig
+    from bench.runner import ExecOptions, run
+    from bench.suites import canonical_suite
+    from policies import policy_class
+
+    pcls = policy_class(a.policy)
+    seeds = int_list(a.seed_list, "--seed-list") if a.seed_list else tuple(
+        DEFAULT_SEED + i for i in range(a.seeds))
+    if a.seeds < 1:
+        raise BenchError(f"--seeds must be >= 1, got {a.seeds}")
+    if a.workers < 1:
+        raise BenchError(f"--workers must be >= 1, got {a.workers}")
+    if a.retries < 0 or a.episode_timeout <= 0:
+        raise BenchError("--retries must be >= 0 and --episode-timeout > 0")
+    pconf = {}
+    for kv in a.policy_arg:
+        pconf.update(parse_kv(kv, "--policy-arg"))
+    for flag in ("checkpoint", "stats", "device", "dtype", "url"):
+        if getattr(a, flag):
+            pconf[flag] = getattr(a, flag)
+    cfg = RunConfig(
+        policy=a.policy, suite=canonical_suite(a.suite), seeds=seeds, policy_config=pconf,
+        tasks=int_list(a.tasks, "--tasks") if a.tasks else None,
+        episodes_per_task=a.episodes_per_task, protocol=a.protocol or pcls.protocol,
+        max_steps=a.max_steps, wait_steps=a.wait_steps, replan_steps=a.replan_steps,
+        image_size=a.image_size or pcls.image_size,
+        perturb=tuple(parse_perturb(p) for p in a.perturb), extra=liberoplus_extra(a))
+    out = a.out or (f"results/{a.policy}_{cfg.suite}_"
+                    f"{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}")
+    opts = ExecOptions(out=out, workers=a.workers, retries=a.retries,
+                       episode_timeout=a.episode_timeout, video=a.video,
+                       retry_errors=a.retry_errors, hard_reset=a.hard_reset, command=tuple(sys.argv),
+                       quiet=a.quiet, executor=a.executor, ray_address=a.ray_address,
+                       envs_per_worker=a.envs_per_worker)
+    print(f"run dir: {out}", file=sys.stderr)
+    summary = run(cfg, opts)
+    print(summary.line(), file=sys.stderr)
+    return 1 if summary.errors else 0
+
+
+def cmd_report(a) -> int:
+    from bench import report
+
+    print(report.render(a.paths, fmt=a.format, detail=a.detail, compare=a.compare,
+                        reference=a.reference))
+    return 0
+
+
+def cmd_list(a) -> int:
+    from perturbations import PERTURBATIONS
+    from policies import POLICIES
+
+    if a.policies or not (a.suite or a.perturbations):
+        print("policies:")
+        for n in POLICIES.names():
+            print(f"  {n:18s} {POLICIES.help(n)}")
+    if a.perturbations:
+        print("perturbations:")
+        for n in PERTURBATIONS.names():
+            print(f"  {n:12s} keys: {', '.join(sorted(PERTURBATIONS.get(n).params_schema))}")
+    if a.suite:
+        from bench.listing import list_suite
+
+        print(list_suite(a.suite, liberoplus_extra(a)))
+    return 0
+
+
+COMMANDS = {"run": cmd_run, "report": cmd_report, "list": cmd_list}
+
+
+def main(argv=None) -> int:
+    ap = build_parser()
+    _extend(ap)
+    a = ap.parse_args(argv)
+    try:
+        return COMMANDS[a.cmd](a)
+    except BenchError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return e.exit_code
+    except KeyboardInterrupt:
+        print("interrupted: finished episodes are saved; run the same command to resume",
+              file=sys.stderr)
+        return 130
+
+
+def _extend(ap) -> None:
+    """Subcommands added by later modules (serve, preview, benchmark) register here."""
+    import importlib
+
+    for mod in ("bench.cli_extra",):
+        try:
+            importlib.import_module(mod).extend(ap, COMMANDS)
+        except ModuleNotFoundError as e:
+            if e.name != mod:
+                raise
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,201 @@
+"""The gymnasium-style wrapper around LIBERO's OffScreenRenderEnv.
+
+Non-obvious behaviours:
+- Images are rendered on demand (``images()``), not on every physics step, unless
+  ``render_every_step=True`` (the standard loop, used as the benchmark baseline).
+- MuJoCo renders upside down; images are rotated 180 degrees (``img[::-1, ::-1]``) here and
+  nowhere else, which is the orientation LIBERO policies were trained on.
+- Reset is robosuite's soft reset by default (``hard_reset=False``): the model and GL context are
+  kept, and the model arrays perturbations may edit are restored from a snapshot taken at build
+  time before every reset, so nothing leaks between episodes.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any, Sequence
+
+import numpy as np
+
+from bench.errors import EpisodeError
+from bench.suites import configure_libero
+
+CAMERAS = {"agentview": "agentview", "wrist": "robot0_eye_in_hand"}
+# Model fields a perturbation may edit; restored before every reset (all small arrays).
+RESTORED_FIELDS = (
+    "cam_pos", "cam_quat", "cam_fovy", "cam_pos0", "cam_mat0", "cam_poscom0",
+    "light_pos", "light_dir", "light_diffuse", "light_specular", "light_ambient",
+    "light_castshadow", "light_active", "light_attenuation", "light_cutoff", "light_exponent",
+    "geom_rgba", "geom_matid", "mat_rgba", "mat_texid", "mat_emission", "mat_specular",
+    "mat_shininess", "mat_reflectance", "mat_texrepeat", "body_pos", "body_quat",
+)
+
+
+class LiberoEnv:
+    """One LIBERO scene, reused across episodes and in-place variants.
+
+    reset(seed=..., options={"init_state": array, "perturbations": [(p, realised), ...],
+    "instruction": str}) -> (obs, info); step(action[7]) -> (obs, reward, terminated, truncated,
+    info). ``obs`` holds proprio and the instruction; ``images()`` adds the camera images.
+    """
+
+    def __init__(self, bddl_file: str, image_size: int = 256, hard_reset: bool = False,
+                 render_every_step: bool = False, cameras: Sequence[str] = ("agentview", "wrist")):
+        if image_size < 8 or image_size > 2048:
+            raise ValueError(f"image_size must be in [8, 2048], got {image_size}")
+        configure_libero()
+        from libero.libero.envs import OffScreenRenderEnv
+
+        self.bddl_file = bddl_file
+        self.image_size = int(image_size)
+        self.cameras = tuple(cameras)
+        self.render_every_step = render_every_step
+        t0 = time.perf_counter()
+        self._env = OffScreenRenderEnv(
+            bddl_file_name=bddl_file, camera_heights=self.image_size, camera_widths=self.image_size,
+            camera_names=[CAMERAS[c] for c in self.cameras], use_camera_obs=render_every_step,
+            hard_reset=hard_reset, horizon=100_000,
+        )
+        self.build_s = time.perf_counter() - t0
+        self.language = self._env.language_instruction
+        self._perturbations: list = []
+        self._instruction = self.language
+        self._snapshot()
+        self._dirty_textures: set[int] = set()
+        self._raw_obs: dict = {}
+        self.frames_rendered = 0
+
+    # --- model access for perturbations -------------------------------------------------
+    @property
+    def sim(self):
+        return self._env.sim
+
+    @property
+    def model(self):
+        return self._env.sim.model._model
+
+    @property
+    def data(self):
+        return self._env.sim.data._data
+
+    @property
+    def robosuite_env(self):
+        return self._env.env
+
+    def _snapshot(self) -> None:
+        m = self.model
+        self._pristine = {f: getattr(m, f).copy() for f in RESTORED_FIELDS if hasattr(m, f)}
+        self._pristine_tex = None
+
+    def edit_texture(self, tex_id: int, rgb: np.ndarray) -> None:
+        """Replace a texture's pixels and upload it to the render context (restored on reset)."""
+        m = self.model
+        if self._pristine_tex is None:
+            self._pristine_tex = m.tex_data.copy()
+        adr, n = m.tex_adr[tex_id], m.tex_height[tex_id] * m.tex_width[tex_id] * m.tex_nchannel[tex_id]
+        m.tex_data[adr:adr + n] = np.asarray(rgb, dtype=np.uint8).reshape(-1)[:n]
+        self._dirty_textures.add(int(tex_id))
+        self._upload(int(tex_id))
+
+    def _upload(self, tex_id: int) -> None:
+        import mujoco
+
+        ctx = self.sim._render_context_offscreen
+        if ctx is not None:
+            mujoco.mjr_uploadTexture(self.model, ctx.con, tex_id)
+
+    def _restore(self) -> None:
+        m = self.model
+        for f, v in self._pristine.items():
+            getattr(m, f)[...] = v
+        if self._dirty_textures:
+            m.tex_data[:] = self._pristine_tex
+            for t in sorted(self._dirty_textures):
+                self._upload(t)
+            self._dirty_textures.clear()
+
+    # --- gymnasium-style API ------------------------------------------------------------
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        options = options or {}
+        self._restore()
+        self._perturbations = list(options.get("perturbations", ()))
+        text = options.get("instruction") or self.language
+        for p, realised in self._perturbations:
+            text = p.instruction(text, realised)
+        self._instruction = text
+        robot = self._env.env.robots[0]
+        robot.init_qpos = np.array(robot.robot_model.init_qpos)
+        for p, realised in self._perturbations:
+            p.before_reset(self, realised)
+        if seed is not None:
+            np.random.seed(seed % 2**32)
+            self._env.seed(seed)
+        self._env.reset()
+        if options.get("init_state") is not None:
+            self._env.set_init_state(np.asarray(options["init_state"]))
+        for p, realised in self._perturbations:
+            p.after_reset(self, realised)
+        self.sim.forward()
+        self._env.env._update_observables(force=True)
+        self._raw_obs = self._env.env._get_observations()
+        self._frame_rng = np.random.default_rng(seed)
+        return self._obs(), {"instruction": self._instruction}
+
+    def step(self, action):
+        action = np.asarray(action, dtype=np.float64)
+        raw, reward, done, info = self._env.step(action)
+        self._raw_obs = raw
+        self._check_stable()
+        return self._obs(), float(reward), bool(done), False, info
+
+    def check_success(self) -> bool:
+        return bool(self._env.check_success())
+
+    def _check_stable(self) -> None:
+        import mujoco
+
+        d = self.data
+        if not (np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()):
+            raise EpisodeError("sim_unstable", "NaN or inf in the simulator state")
+        for w in (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQPOS,
+                  mujoco.mjtWarning.mjWARN_BADQVEL):
+            if d.warning[w].number > 0:
+                raise EpisodeError("sim_unstable", f"MuJoCo warning {w.name}")
+
+    def _obs(self) -> dict[str, Any]:
+        r = self._raw_obs
+        return {
+            "eef_pos": np.array(r["robot0_eef_pos"]),
+            "eef_quat": np.array(r["robot0_eef_quat"]),  # xyzw, robosuite convention
+            "gripper_qpos": np.array(r["robot0_gripper_qpos"]),
+            "joint_pos": np.array(r["robot0_joint_pos"]),
+            "instruction": self._instruction,
+        }
+
+    def images(self) -> dict[str, np.ndarray]:
+        """Upright uint8 HxWx3 images of the current state, after perturbation hooks."""
+        out = {}
+        for cam in self.cameras:
+            key = f"{CAMERAS[cam]}_image"
+            if self.render_every_step and key in self._raw_obs:
+                img = self._raw_obs[key]
+            else:
+                img = self.sim.render(camera_name=CAMERAS[cam], width=self.image_size,
+                                      height=self.image_size)
+                self.frames_rendered += 1
+            out[cam] = np.ascontiguousarray(img[::-1, ::-1])
+        for p, realised in self._perturbations:
+            out = p.observation(out, realised, self._frame_rng)
+        return out
+
+    def close(self) -> None:
+        try:
+            self._env.close()
+        except Exception:  # closing a broken GL context must not mask the real error
+            pass
+
+
+def quat_angle_deg(q1, q2) -> float:
+    d = abs(float(np.dot(q1, q2)) / (np.linalg.norm(q1) * np.linalg.norm(q2)))
+    return math.degrees(2 * math.acos(min(1.0, d)))

@@ -1,0 +1,75 @@
+"""run_episode(env, policy, spec) -> outcome: the published loop, in one screen.
+
+Non-obvious behaviours:
+- The first ``wait_steps`` steps send the no-op action while objects settle; the policy is not
+  asked and success is not checked (as openpi and Fast-WAM do). They do not count in ``steps``.
+- The policy returns a chunk; the first ``replan_steps`` rows are executed, then it is asked again.
+- Success is the env's ``done`` (the BDDL goal holds); ``steps`` counts policy-driven steps.
+- Any exception is re-raised as EpisodeError tagged by phase, so the runner records an infra
+  error instead of a policy failure.
+"""
+
+from __future__ import annotations
+
+import collections
+import time
+
+import numpy as np
+
+from bench.errors import EpisodeError
+from bench.suites import NOOP_ACTION
+from policies.base import EpisodeInfo
+
+
+def _phase(phase: str, fn, *args):
+    try:
+        return fn(*args)
+    except EpisodeError:
+        raise
+    except Exception as e:  # every failure is tagged with where it happened
+        raise EpisodeError(phase, f"{type(e).__name__}: {e}") from e
+
+
+def check_chunk(chunk) -> np.ndarray:
+    a = np.asarray(chunk, dtype=np.float64)
+    if a.ndim == 1 and a.shape[0] == 7:
+        a = a[None]
+    if a.ndim != 2 or a.shape[1] != 7 or a.shape[0] == 0:
+        raise EpisodeError("policy", f"action chunk must have shape [k, 7], got {list(a.shape)}")
+    if not np.isfinite(a).all():
+        raise EpisodeError("policy", "action chunk contains NaN or inf")
+    return a
+
+
+def run_episode(env, policy, spec, init_state, perturbations=(), recorder=None) -> dict:
+    t0 = time.perf_counter()
+    obs, info = _phase("reset", env.reset, spec.seed,
+                       {"init_state": init_state, "perturbations": perturbations,
+                        "instruction": spec.instruction})
+    instruction = info["instruction"]
+    _phase("policy", policy.reset, EpisodeInfo(spec.episode_key, spec.task_suite, spec.task_id,
+                                               instruction, spec.seed, spec.init_state))
+    noop = np.asarray(NOOP_ACTION)
+    for _ in range(spec.wait_steps):
+        obs, *_ = _phase("step", env.step, noop)
+        if recorder:
+            recorder.add(_phase("render", env.images))
+    plan: collections.deque = collections.deque()
+    policy_s, steps, success = 0.0, 0, False
+    while steps < spec.max_steps:
+        if not plan:
+            if policy.needs_images:
+                obs.update({f"{k}_image": v for k, v in _phase("render", env.images).items()})
+            tp = time.perf_counter()
+            chunk = check_chunk(_phase("policy", policy.act, obs))
+            policy_s += time.perf_counter() - tp
+            plan.extend(chunk[: spec.replan_steps])
+        obs, _, done, _, _ = _phase("step", env.step, plan.popleft())
+        steps += 1
+        if recorder:
+            recorder.add(_phase("render", env.images))
+        if done:
+            success = True
+            break
+    return {"success": int(success), "steps": steps, "instruction": instruction,
+            "wall_s": round(time.perf_counter() - t0, 3), "policy_s": round(policy_s, 3)}

@@ -1,0 +1,29 @@
+"""The small exception tree the CLI turns into one line and an exit code."""
+
+from __future__ import annotations
+
+
+class BenchError(Exception):
+    """A user-facing error: the message names the problem and the fix."""
+
+    exit_code = 2
+
+
+class DependencyNotInstalled(BenchError):
+    """An optional package or system library is missing."""
+
+
+class SpecMismatch(BenchError):
+    """A run dir, manifest or config does not match what was asked for."""
+
+
+class EpisodeError(Exception):
+    """An infrastructure failure inside one episode; never a policy failure.
+
+    ``phase`` says where it happened: env_build, reset, perturb, policy, step, render, worker, timeout.
+    """
+
+    def __init__(self, phase: str, message: str):
+        super().__init__(f"{phase}: {message}")
+        self.phase = phase
+        self.message = message

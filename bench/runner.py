@@ -1,0 +1,291 @@
+"""Plan, resume, execute on local worker processes, and write every row through one writer.
+
+Non-obvious behaviours:
+- Workers are spawned (not forked) and pull one spec at a time; the parent knows which episode
+  each worker holds, so a worker that dies or hangs past ``episode_timeout`` is killed, the episode
+  gets an error row (or a retry) and a fresh worker takes its place.
+- An errored attempt is retried up to ``retries`` times; the failed attempts go to attempts.csv,
+  and episodes.csv gets one row per key: the ok row, or the last error.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import multiprocessing as mp
+import os
+import queue
+import sys
+import time
+
+from bench.errors import BenchError
+from bench.plan import RunConfig, plan
+from bench.results import RunDir, versions
+from bench.spec import EpisodeSpec
+
+
+@dataclasses.dataclass
+class ExecOptions:
+    """How to run (not what): never part of the manifest config, free to change on resume."""
+
+    out: str
+    workers: int = 1
+    retries: int = 2
+    episode_timeout: float = 3600.0
+    video: bool = False
+    retry_errors: bool = False
+    hard_reset: bool = False
+    render_every_step: bool = False
+    command: tuple = ()
+    quiet: bool = False
+    executor: str = "local"
+    ray_address: str | None = None
+    envs_per_worker: int = 1
+
+
+@dataclasses.dataclass
+class Summary:
+    planned: int
+    skipped: int
+    ran: int = 0
+    ok: int = 0
+    successes: int = 0
+    errors: int = 0
+    error_reasons: collections.Counter = dataclasses.field(default_factory=collections.Counter)
+    wall_s: float = 0.0
+
+    def line(self) -> str:
+        rate = f"{self.successes / self.ok:.1%}" if self.ok else "n/a"
+        reasons = "; ".join(f"{r} x{n}" for r, n in self.error_reasons.most_common(5))
+        return (f"done: {self.ran} episodes run ({self.skipped} already finished of "
+                f"{self.planned} planned), success {rate} over {self.ok} ok episodes, "
+                f"{self.errors} errored for good" + (f" ({reasons})" if reasons else "")
+                + f", {self.wall_s:.0f} s")
+
+
+class Progress:
+    def __init__(self, total: int, quiet: bool = False):
+        self.total, self.done, self.succ, self.ok, self.err = total, 0, 0, 0, 0
+        self.t0, self.quiet = time.time(), quiet
+
+    def update(self, row: dict) -> None:
+        self.done += 1
+        if row["status"] == "ok":
+            self.ok += 1
+            self.succ += int(row["success"])
+        else:
+            self.err += 1
+        if self.quiet:
+            return
+        el = max(time.time() - self.t0, 1e-9)
+        epm = self.done / el * 60
+        eta = (self.total - self.done) / (self.done / el)
+        rate = f"{self.succ / self.ok:.1%}" if self.ok else "n/a"
+        print(f"[{self.done}/{self.total}] success {rate} errors {self.err} | {epm:.1f} ep/min | "
+              f"ETA {_hms(eta)} | {row['task_suite']} task {row['task_id']} init {row['init_state']}"
+              f" seed {row['seed']}: {row['status'] if row['status'] != 'ok' else ('success' if int(row['success']) else 'failure')}",
+              file=sys.stderr, flush=True)
+
+
+def _hms(s: float) -> str:
+    s = int(s)
+    return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
+
+
+def run(cfg: RunConfig, opts: ExecOptions) -> Summary:
+    from bench.render import setup_gl
+
+    specs = plan(cfg)
+    keys = [s.episode_key for s in specs]
+    if len(set(keys)) != len(keys):
+        raise BenchError("internal: the plan has duplicate episode keys")
+    from policies import policy_class
+
+    pcls = policy_class(cfg.policy)
+    rd = RunDir(opts.out)
+    manifest = {"command": list(opts.command), "versions": versions(),
+                "protocol": {"name": cfg.protocol, **_protocol_table(cfg, specs)},
+                "seeds": list(cfg.seeds), "n_planned": len(specs),
+                "policy": {"name": cfg.policy, "class": f"{pcls.__module__}.{pcls.__name__}",
+                           "declared_protocol": pcls.protocol, "config": cfg.policy_config},
+                "renderer": os.environ.get("MUJOCO_GL") or "auto"}
+    done = rd.open(cfg.as_dict(), manifest)
+    try:
+        todo = [s for s in specs if s.episode_key not in done
+                or (opts.retry_errors and done[s.episode_key]["status"] != "ok")]
+        summary = Summary(planned=len(specs), skipped=len(specs) - len(todo))
+        if not todo:
+            return summary
+        backend = setup_gl()
+        t0 = time.time()
+        if opts.executor == "ray":
+            from bench.ray_executor import run_ray
+
+            run_ray(cfg, opts, todo, rd, summary, backend)
+        else:
+            LocalExecutor(cfg, opts, rd, summary, backend).run(todo)
+        summary.wall_s = time.time() - t0
+        return summary
+    finally:
+        rd.close()
+
+
+def _protocol_table(cfg: RunConfig, specs: list[EpisodeSpec]) -> dict:
+    by_suite = {}
+    for s in specs:
+        by_suite.setdefault(s.task_suite, {"max_steps": s.max_steps, "wait_steps": s.wait_steps,
+                                           "replan_steps": s.replan_steps})
+    return {"per_suite": by_suite}
+
+
+class LocalExecutor:
+    def __init__(self, cfg: RunConfig, opts: ExecOptions, rd: RunDir, summary: Summary,
+                 backend: str):
+        self.cfg, self.opts, self.rd, self.summary = cfg, opts, rd, summary
+        self.ctx = mp.get_context("spawn")
+        self.outbox = self.ctx.Queue()
+        self.args = {"policy": cfg.policy, "policy_config": cfg.policy_config,
+                     "protocol": cfg.protocol, "hard_reset": opts.hard_reset,
+                     "render_every_step": opts.render_every_step,
+                     "video_dir": str(rd.path / "videos") if opts.video else None,
+                     "env": {k: os.environ[k] for k in ("MUJOCO_GL", "PYOPENGL_PLATFORM",
+                                                        "LIBERO_CONFIG_PATH") if k in os.environ}}
+        self.workers: dict[int, dict] = {}
+        self.next_wid = 0
+        self.attempts: collections.Counter = collections.Counter()
+
+    def spawn(self) -> None:
+        from bench.worker import worker_main
+
+        wid = self.next_wid
+        self.next_wid += 1
+        inbox = self.ctx.Queue()
+        p = self.ctx.Process(target=worker_main, args=(wid, self.args, inbox, self.outbox),
+                             daemon=True)
+        p.start()
+        self.workers[wid] = {"proc": p, "inbox": inbox, "spec": None, "since": None,
+                             "ready": False, "scene": None}
+
+    def run(self, todo: list[EpisodeSpec]) -> None:
+        groups: "collections.OrderedDict[str, collections.deque]" = collections.OrderedDict()
+        for s in todo:
+            groups.setdefault(s.scene, collections.deque()).append(s)
+        self.groups = groups
+        self.progress = Progress(len(todo), self.opts.quiet)
+        n = max(1, min(self.opts.workers, len(todo)))
+        for _ in range(n):
+            self.spawn()
+        remaining = len(todo)
+        try:
+            while remaining:
+                self.assign()
+                try:
+                    msg = self.outbox.get(timeout=0.5)
+                except queue.Empty:
+                    msg = None
+                if msg is not None:
+                    remaining -= self.handle(msg)
+                remaining -= self.check_health()
+        finally:
+            for w in self.workers.values():
+                try:
+                    w["inbox"].put(None)
+                except Exception:
+                    pass
+            for w in self.workers.values():
+                w["proc"].join(timeout=10)
+                if w["proc"].is_alive():
+                    w["proc"].kill()
+
+    def next_spec(self, w: dict):
+        if w["scene"] in self.groups and self.groups[w["scene"]]:
+            return self.groups[w["scene"]].popleft()
+        busy = {x["scene"] for x in self.workers.values() if x is not w}
+        for scene, dq in list(self.groups.items()):
+            if not dq:
+                del self.groups[scene]
+                continue
+            if scene not in busy:
+                w["scene"] = scene
+                return dq.popleft()
+        for scene, dq in self.groups.items():  # all scenes taken: share the largest
+            if dq:
+                w["scene"] = scene
+                return dq.popleft()
+        return None
+
+    def assign(self) -> None:
+        for w in self.workers.values():
+            if w["ready"] and w["spec"] is None:
+                spec = self.next_spec(w)
+                if spec is None:
+                    return
+                self.attempts[spec.episode_key] += 1
+                w["spec"], w["since"] = spec, time.time()
+                w["inbox"].put((spec.to_dict(), self.attempts[spec.episode_key]))
+
+    def handle(self, msg) -> int:
+        kind, wid, payload = msg
+        w = self.workers.get(wid)
+        if w is None:
+            return 0
+        if kind == "ready":
+            w["ready"] = True
+        elif kind == "fatal":
+            raise BenchError(payload)
+        elif kind == "start":
+            w["since"] = time.time()
+        elif kind == "row":
+            spec = w["spec"]
+            w["spec"] = None
+            return self.record(spec, payload)
+        return 0
+
+    def record(self, spec: EpisodeSpec, row: dict) -> int:
+        """Write a finished attempt; return 1 when the key is settled, 0 when it is retried."""
+        if row["status"] != "ok" and self.attempts[spec.episode_key] <= self.opts.retries:
+            self.rd.append_attempt(row)
+            self.groups.setdefault(spec.scene, collections.deque()).appendleft(spec)
+            self.groups.move_to_end(spec.scene, last=False)
+            return 0
+        self.rd.append(row)
+        self.summary.ran += 1
+        if row["status"] == "ok":
+            self.summary.ok += 1
+            self.summary.successes += int(row["success"])
+        else:
+            self.summary.errors += 1
+            self.summary.error_reasons[row["error"].split(":")[0]] += 1
+        self.progress.update(row)
+        return 1
+
+    def check_health(self) -> int:
+        from bench.worker import base_row
+
+        settled = 0
+        for wid, w in list(self.workers.items()):
+            alive = w["proc"].is_alive()
+            hung = (w["spec"] is not None and w["since"] is not None
+                    and time.time() - w["since"] > self.opts.episode_timeout)
+            if alive and not hung:
+                continue
+            if hung:
+                w["proc"].kill()
+                w["proc"].join(timeout=10)
+                reason = f"timeout: episode exceeded {self.opts.episode_timeout:g} s (watchdog)"
+            else:
+                reason = f"worker: process died (exit code {w['proc'].exitcode})"
+            del self.workers[wid]
+            if w["spec"] is not None:
+                spec = w["spec"]
+                row = base_row(spec)
+                row.update(status="error", error=reason, attempt=self.attempts[spec.episode_key],
+                           protocol=self.cfg.protocol, worker=wid, success="", steps="",
+                           wall_s=round(time.time() - w["since"], 3))
+                settled += self.record(spec, row)
+            elif not w["ready"]:
+                raise BenchError(f"a worker died while starting ({reason}); run with --workers 1 "
+                                 "to see its error")
+            if any(self.groups.values()) or any(x["spec"] for x in self.workers.values()):
+                self.spawn()
+        return settled

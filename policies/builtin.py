@@ -1,0 +1,49 @@
+"""Built-in policies that need no weights: baselines and plumbing checks."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from policies.base import EpisodeInfo, Policy
+
+NOOP = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float64)
+
+
+class NoopPolicy(Policy):
+    """Holds still with the gripper open (the no-op action)."""
+
+    name = "noop"
+    needs_images = False
+
+    def __init__(self, chunk: int = 5, **config):
+        super().__init__(chunk=int(chunk), **config)
+        self.chunk = int(chunk)
+
+    def act(self, obs):
+        return np.tile(NOOP, (self.chunk, 1))
+
+
+class RandomPolicy(Policy):
+    """Uniform random actions in [-scale, scale], gripper +-1; seeded per episode from its seed."""
+
+    name = "random"
+
+    def __init__(self, scale: float = 1.0, chunk: int = 5, seed_offset: int = 0, **config):
+        super().__init__(scale=float(scale), chunk=int(chunk), seed_offset=int(seed_offset),
+                         **config)
+        if not 0 < float(scale) <= 1:
+            raise ValueError(f"scale must be in (0, 1], got {scale}")
+        self.scale, self.chunk, self.seed_offset = float(scale), int(chunk), int(seed_offset)
+        self._rng = np.random.default_rng(0)
+
+    def reset(self, episode: EpisodeInfo) -> None:
+        ss = np.random.SeedSequence([episode.seed + self.seed_offset, episode.task_id,
+                                     episode.init_state])
+        self._rng = np.random.default_rng(ss)
+
+    def act(self, obs):
+        # Reads both images so it is a fair stand-in for a vision policy (renders are not skipped).
+        _ = int(obs["agentview_image"][0, 0, 0]) + int(obs["wrist_image"][0, 0, 0])
+        a = self._rng.uniform(-self.scale, self.scale, size=(self.chunk, 7))
+        a[:, 6] = np.where(self._rng.random(self.chunk) < 0.5, -1.0, 1.0)
+        return a
