@@ -62,6 +62,9 @@ class LiberoEnv:
         self._perturbations: list = []
         self._instruction = self.language
         self._snapshot()
+        # robosuite's soft reset leaves the gripper's incremental action from the last episode;
+        # a hard reset starts it from zero. Restoring it makes soft reset match hard reset.
+        self._gripper_action0 = np.array(self._env.env.robots[0].gripper.current_action)
         self._dirty_textures: set[int] = set()
         self._raw_obs: dict = {}
         self.frames_rendered = 0
@@ -126,6 +129,7 @@ class LiberoEnv:
         self._instruction = text
         robot = self._env.env.robots[0]
         robot.init_qpos = np.array(robot.robot_model.init_qpos)
+        robot.gripper.current_action = self._gripper_action0.copy()
         for p, realised in self._perturbations:
             p.before_reset(self, realised)
         if seed is not None:

@@ -135,6 +135,13 @@ class RunDir:
             raise BenchError(f"--out {self.path} exists and is not a directory; choose another path")
         self.path.mkdir(parents=True, exist_ok=True)
         self._lock()
+        try:
+            return self._open_locked(config, manifest_extra)
+        except BaseException:
+            self.close()
+            raise
+
+    def _open_locked(self, config: dict, manifest_extra: dict) -> dict[str, dict]:
         mpath = self.path / MANIFEST
         if mpath.is_file():
             try:

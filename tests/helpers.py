@@ -1,0 +1,43 @@
+"""Shared helpers for tests that run the real `bench` CLI in a subprocess."""
+
+from __future__ import annotations
+
+import csv
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared"
+# Small, fast episodes on the real simulator.
+FAST = ["--image-size", "64", "--max-steps", "6", "--wait-steps", "2", "--quiet"]
+
+
+def bench_cmd(*args: str) -> list[str]:
+    return [sys.executable, "-m", "bench.cli", *args]
+
+
+def run_bench(*args: str, timeout: float = 300, check: bool = False) -> subprocess.CompletedProcess:
+    proc = subprocess.run(bench_cmd(*args), capture_output=True, text=True, timeout=timeout,
+                          cwd=ROOT, env=dict(os.environ))
+    if check and proc.returncode != 0:
+        raise AssertionError(f"bench {' '.join(args)} failed ({proc.returncode}):\n{proc.stderr}")
+    return proc
+
+
+def rows(run_dir) -> list[dict]:
+    p = Path(run_dir) / "episodes.csv"
+    with open(p, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def wait_for_rows(run_dir, n: int, timeout: float = 240) -> None:
+    p = Path(run_dir) / "episodes.csv"
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        if p.is_file() and p.read_text().count("\n") >= n + 1:
+            return
+        time.sleep(0.2)
+    raise AssertionError(f"{p} did not reach {n} rows in {timeout} s")

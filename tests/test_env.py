@@ -1,0 +1,80 @@
+"""The env wrapper on the real simulator: observations, orientation, reset, render on demand."""
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.sim
+
+
+@pytest.fixture(scope="module")
+def init_states(spatial_task0):
+    from bench.suites import load_init_states
+
+    return load_init_states(spatial_task0.init_states_file)
+
+
+def test_observation_schema(libero_env, spatial_task0, init_states):
+    obs, info = libero_env.reset(seed=0, options={"init_state": init_states[0],
+                                                  "instruction": spatial_task0.language})
+    assert obs["instruction"] == spatial_task0.language == info["instruction"]
+    assert obs["eef_pos"].shape == (3,) and obs["eef_quat"].shape == (4,)
+    assert obs["gripper_qpos"].shape == (2,) and obs["joint_pos"].shape == (7,)
+    assert np.linalg.norm(obs["eef_quat"]) == pytest.approx(1.0, abs=1e-6)
+    imgs = libero_env.images()
+    for k in ("agentview", "wrist"):
+        assert imgs[k].shape == (64, 64, 3) and imgs[k].dtype == np.uint8
+        assert imgs[k].std() > 5  # a real scene, not a blank frame
+
+
+def test_images_are_rotated_180_once(libero_env, init_states):
+    libero_env.reset(seed=0, options={"init_state": init_states[0]})
+    imgs = libero_env.images()
+    raw = libero_env.sim.render(camera_name="agentview", width=64, height=64)
+    assert np.array_equal(imgs["agentview"], raw[::-1, ::-1])
+    raw_w = libero_env.sim.render(camera_name="robot0_eye_in_hand", width=64, height=64)
+    assert np.array_equal(imgs["wrist"], raw_w[::-1, ::-1])
+    # Upright: the table (bright, low texture variance) fills the bottom rows; raw has it on top.
+    assert imgs["agentview"][-8:].mean() != pytest.approx(raw[-8:].mean(), abs=1.0)
+
+
+def test_init_state_sets_the_scene_and_soft_reset_does_not_leak(libero_env, init_states):
+    o1, _ = libero_env.reset(seed=0, options={"init_state": init_states[0]})
+    q1 = libero_env.data.qpos.copy()
+    im1 = libero_env.images()["agentview"]
+    for _ in range(5):
+        libero_env.step([0.5, 0.3, -0.2, 0, 0, 0, 1])
+    assert not np.allclose(libero_env.data.qpos, q1)
+    o2, _ = libero_env.reset(seed=0, options={"init_state": init_states[0]})
+    assert np.array_equal(libero_env.data.qpos, q1)
+    assert np.array_equal(o1["eef_pos"], o2["eef_pos"])
+    assert np.array_equal(libero_env.images()["agentview"], im1)
+    libero_env.reset(seed=0, options={"init_state": init_states[1]})
+    assert not np.allclose(libero_env.data.qpos, q1)
+
+
+def test_steps_render_nothing(libero_env, init_states):
+    libero_env.reset(seed=0, options={"init_state": init_states[0]})
+    n = libero_env.frames_rendered
+    for _ in range(3):
+        obs, r, term, trunc, info = libero_env.step([0, 0, 0, 0, 0, 0, -1])
+    assert libero_env.frames_rendered == n and "agentview_image" not in obs
+    assert term is False and trunc is False
+
+
+def test_soft_reset_matches_hard_reset(spatial_task0, init_states):
+    """Cheap reset keeps outcomes: a fixed action sequence gives the same trajectory."""
+    from bench.env import LiberoEnv
+
+    actions = np.random.default_rng(0).uniform(-1, 1, size=(25, 7))
+    trajs = []
+    for hard in (True, False):
+        env = LiberoEnv(spatial_task0.bddl_file, image_size=32, hard_reset=hard)
+        qs = []
+        for ep in range(2):  # the second episode runs after a reset of the chosen kind
+            env.reset(seed=7, options={"init_state": init_states[0]})
+            qs = [env.step(a)[0]["joint_pos"] for a in actions]
+        trajs.append(np.array(qs))
+        env.close()
+    divergence = np.abs(trajs[0] - trajs[1]).max()
+    print(f"soft vs hard reset: max joint divergence over 25 steps = {divergence:.3e} rad")
+    assert divergence == 0.0

@@ -1,0 +1,106 @@
+"""The loop's wait / replan / step-limit behaviour: on a tiny fake env, then on the real one."""
+
+import numpy as np
+import pytest
+
+from bench.episode import check_chunk, run_episode
+from bench.errors import EpisodeError
+from bench.spec import EpisodeSpec
+from policies.base import Policy
+
+
+def spec(**kw):
+    base = dict(suite="libero_spatial", task_suite="libero_spatial", task_id=0, task_name="t",
+                bddl_file="x.bddl", init_states_file="x", init_state=0, instruction="do it",
+                seed=1, policy="counting", policy_config={}, max_steps=12, wait_steps=3,
+                replan_steps=5)
+    base.update(kw)
+    return EpisodeSpec(**base)
+
+
+class FakeEnv:
+    """Loop-logic double: succeeds at a chosen step; records every action."""
+
+    def __init__(self, success_at=None):
+        self.actions, self.success_at = [], success_at
+
+    def reset(self, seed=None, options=None):
+        self.actions = []
+        return {"instruction": options["instruction"]}, {"instruction": options["instruction"]}
+
+    def step(self, a):
+        self.actions.append(np.array(a))
+        done = self.success_at is not None and len(self.actions) >= self.success_at
+        return {}, 0.0, done, False, {}
+
+    def images(self):
+        return {"agentview": np.zeros((4, 4, 3), np.uint8), "wrist": np.zeros((4, 4, 3), np.uint8)}
+
+
+class CountingPolicy(Policy):
+    name = "counting"
+
+    def __init__(self, chunk=8):
+        super().__init__()
+        self.calls, self.chunk = 0, chunk
+
+    def act(self, obs):
+        assert obs["agentview_image"].ndim == 3 and obs["wrist_image"].dtype == np.uint8
+        self.calls += 1
+        a = np.zeros((self.chunk, 7))
+        a[:, 0] = self.calls * 100 + np.arange(self.chunk)  # identifies call and row
+        return a
+
+
+def test_wait_replan_and_limit():
+    env, pol = FakeEnv(), CountingPolicy()
+    out = run_episode(env, pol, spec(), init_state=None)
+    assert out["success"] == 0 and out["steps"] == 12
+    assert len(env.actions) == 3 + 12
+    assert all((a == [0, 0, 0, 0, 0, 0, -1]).all() for a in env.actions[:3])
+    assert pol.calls == 3  # at policy steps 0, 5, 10
+    xs = [a[0] for a in env.actions[3:]]
+    assert xs == [100, 101, 102, 103, 104, 200, 201, 202, 203, 204, 300, 301]
+
+
+def test_success_stops_the_episode():
+    env = FakeEnv(success_at=3 + 7)
+    out = run_episode(env, CountingPolicy(), spec(), init_state=None)
+    assert out["success"] == 1 and out["steps"] == 7
+
+
+def test_short_chunk_is_requeried():
+    env, pol = FakeEnv(), CountingPolicy(chunk=2)
+    run_episode(env, pol, spec(max_steps=6), init_state=None)
+    assert pol.calls == 3
+
+
+@pytest.mark.parametrize("bad, msg", [(np.zeros((3, 6)), "shape"), (np.full((2, 7), np.nan), "NaN"),
+                                      (np.zeros((0, 7)), "shape")])
+def test_bad_chunks_are_infra_errors(bad, msg):
+    with pytest.raises(EpisodeError, match=msg) as e:
+        check_chunk(bad)
+    assert e.value.phase == "policy"
+
+
+def test_policy_exception_is_tagged():
+    class Boom(CountingPolicy):
+        def act(self, obs):
+            raise RuntimeError("kaput")
+
+    with pytest.raises(EpisodeError, match="policy: RuntimeError: kaput"):
+        run_episode(FakeEnv(), Boom(), spec(), init_state=None)
+
+
+@pytest.mark.sim
+def test_real_env_counts_steps_and_renders_only_at_queries(libero_env, spatial_task0):
+    from bench.suites import load_init_states
+
+    init = load_init_states(spatial_task0.init_states_file)[0]
+    pol = CountingPolicy()
+    before = libero_env.frames_rendered
+    out = run_episode(libero_env, pol, spec(max_steps=11, wait_steps=2,
+                                            bddl_file=spatial_task0.bddl_file), init)
+    assert out["steps"] == 11 and pol.calls == 3
+    # Two cameras per query, nothing on the other 10 physics steps.
+    assert libero_env.frames_rendered - before == 2 * 3
