@@ -51,9 +51,12 @@ class Table:
         self.counts = collections.defaultdict(
             lambda: collections.defaultdict(lambda: collections.defaultdict(lambda: [0, 0])))
         self.errors = collections.defaultdict(collections.Counter)
+        self.substitutes = collections.defaultdict(collections.Counter)
 
-    def add(self, row: dict, column: str) -> None:
-        pol = row["policy"]
+    def add(self, row: dict, column: str, label: str | None = None) -> None:
+        pol = label or row["policy"]
+        if row.get("fidelity") == "substitute":
+            self.substitutes[pol][column] += 1
         if row["status"] != "ok":
             self.errors[pol][column] += 1
             return
@@ -85,14 +88,18 @@ class Table:
         return sorted(set(self.counts) | set(self.errors))
 
 
-def build_tables(rows: list[dict]) -> list[Table]:
+def build_tables(rows: list[dict], detail: bool = False) -> list[Table]:
     clean = Table("LIBERO", LIBERO_COLS + ["libero_90"],
                   {**SUITE_COLUMNS}, 1)
     plus = Table("LIBERO-Plus", PLUS_COLS, PLUS_NAMES, 2)
+    by_suite = Table("LIBERO-Plus per suite", PLUS_COLS, PLUS_NAMES, 2)
+    by_level = Table("LIBERO-Plus per level (difficulty, or layout level)", PLUS_COLS, PLUS_NAMES, 2)
     other = Table("Perturbed (per dimension and level)", [], {}, 1)
     for r in rows:
         if r["suite"] == "libero_plus":
             plus.add(r, r["dimension"])
+            by_suite.add(r, r["dimension"], f"{r['policy']} / {r['task_suite']}")
+            by_level.add(r, r["dimension"], f"{r['policy']} / L{r.get('level') or '?'}")
         elif r["dimension"] == "clean":
             clean.add(r, r["task_suite"])
         else:
@@ -104,7 +111,8 @@ def build_tables(rows: list[dict]) -> list[Table]:
     if not any(clean.counts[p].get("libero_90") for p in clean.counts):
         clean.columns = LIBERO_COLS
     other.columns.sort()
-    return [t for t in (clean, plus, other) if t.policies()]
+    extra = (by_suite, by_level) if detail else ()
+    return [t for t in (clean, plus, *extra, other) if t.policies()]
 
 
 def _pct(v, digits) -> str:
@@ -114,7 +122,7 @@ def _pct(v, digits) -> str:
 def markdown(tables: list[Table], detail: bool) -> str:
     out = []
     for t in tables:
-        plus = t.title == "LIBERO-Plus"
+        plus = t.title.startswith("LIBERO-Plus")
         head = ["Policy"] + [t.names.get(c, c) for c in t.columns] + ["Avg."] + (["Pooled"] if plus else [])
         out.append(f"### {t.title} success rate (%), mean over seeds")
         out += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -124,10 +132,20 @@ def markdown(tables: list[Table], detail: bool) -> str:
             k, n = t.pooled(pol)
             pooled = [_pct(k / n if n else None, t.digits)] if plus else []
             out.append("| " + " | ".join([pol] + cells + [avg] + pooled) + " |")
+            if t.substitutes[pol]:
+                share = []
+                for c in t.columns:
+                    n = sum(x[1] for x in t.counts[pol].get(c, {}).values()) + t.errors[pol][c]
+                    share.append(f"{100 * t.substitutes[pol][c] / n:.0f}%" if n else "-")
+                out.append("| " + " | ".join([f"{pol}: substitute share"] + share + [""] +
+                                             ([""] if plus else [])) + " |")
         if any(not t.complete(p) for p in t.policies()):
             out.append("\n\\* Avg. over the columns present only.")
         out.append("")
-        if detail:
+        if any(t.substitutes.values()):
+            out.append("Substitute rows ran a native transform in place of an upstream scene that "
+                       "needs LIBERO-Plus's assets.zip (fidelity=substitute).\n")
+        if detail and t.title in ("LIBERO", "LIBERO-Plus") or detail and t.title.startswith("Pert"):
             out.append(detail_md(t))
     return "\n".join(out)
 
@@ -184,7 +202,7 @@ def as_records(tables: list[Table]) -> list[dict]:
 
 def render(paths, fmt: str = "md", detail: bool = False, compare=None, reference=None) -> str:
     rows = load(paths)
-    tables = build_tables(rows)
+    tables = build_tables(rows, detail)
     if fmt == "json":
         return json.dumps(as_records(tables), indent=1)
     if fmt == "csv":

@@ -1,0 +1,37 @@
+"""`bench list --suite S`: episodes per suite x dimension of a plan, without running it."""
+
+from __future__ import annotations
+
+import collections
+
+from bench.errors import BenchError
+
+
+def list_suite(suite: str, extra: dict) -> str:
+    from bench.suites import LIBERO_SUITES, canonical_suite, suite_tasks
+
+    suite = canonical_suite(suite)
+    if suite == "libero_plus":
+        from bench.liberoplus import DIMENSIONS, PLUS_SUITES, select
+
+        vs = select(extra)
+        counts = collections.Counter((v["task_suite"], v["dimension"]) for v in vs)
+        suites = [s for s in PLUS_SUITES if any(c[0] == s for c in counts)]
+        return table(suites, list(DIMENSIONS), counts)
+    if suite in LIBERO_SUITES:
+        tasks = suite_tasks(suite)
+        lines = [f"{suite}: {len(tasks)} tasks x 50 init states"]
+        lines += [f"  {t.task_id:2d}  {t.language}" for t in tasks]
+        return "\n".join(lines)
+    raise BenchError(f"Unknown suite {suite!r} for list; try libero_plus or a LIBERO suite")
+
+
+def table(rows: list[str], cols: list[str], counts) -> str:
+    head = ["suite"] + cols + ["all"]
+    out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        vals = [counts.get((r, c), 0) for c in cols]
+        out.append("| " + " | ".join([r] + [str(v) for v in vals] + [str(sum(vals))]) + " |")
+    tot = [sum(counts.get((r, c), 0) for r in rows) for c in cols]
+    out.append("| " + " | ".join(["all"] + [str(v) for v in tot] + [str(sum(tot))]) + " |")
+    return "\n".join(out)

@@ -1,0 +1,46 @@
+"""The DreamWAM paper's reported numbers (PROTOCOL.md), printed beside measured rows."""
+
+from __future__ import annotations
+
+from bench.report import LIBERO_COLS, PLUS_COLS, PLUS_NAMES
+from bench.suites import SUITE_COLUMNS
+
+# Two seeds each; per-column values, then the paper's Avg.
+PAPER_PLUS = {
+    "Fast-WAM": ([16.26, 44.13, 66.82, 79.77, 52.60, 38.54, 61.38], 51.36),
+    "DreamWAM-uncond": ([30.39, 59.23, 77.29, 85.90, 64.68, 56.65, 69.97], 63.44),
+    "Fast-WAM-Joint": ([39.59, 60.90, 92.32, 94.57, 57.62, 58.59, 80.52], 69.16),
+    "DreamWAM": ([53.78, 63.61, 94.80, 96.67, 71.56, 67.15, 80.72], 75.47),
+}
+PAPER_LIBERO = {
+    "Fast-WAM": ([97.0, 99.8, 97.6, 94.8], 97.30),
+    "DreamWAM-uncond": ([99.2, 99.6, 98.4, 96.4], 98.40),
+    "Fast-WAM-Joint": ([99.4, 98.2, 98.8, 95.6], 98.00),
+    "DreamWAM": ([99.6, 99.8, 98.6, 97.6], 98.90),
+}
+POLICY_NAMES = {"fastwam": "Fast-WAM", "fastwam_joint": "Fast-WAM-Joint", "dreamwam": "DreamWAM",
+                "dreamwam_uncond": "DreamWAM-uncond"}
+
+
+def _rows(title, cols, names, measured, paper, digits, pooled=False):
+    head = ["Policy", "source"] + [names[c] for c in cols] + ["Avg."]
+    out = [f"### {title}: measured vs the DreamWAM paper (reference, two seeds)",
+           "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for pol in (measured.policies() if measured else []):
+        cells = [measured.cell(pol, c) for c in cols]
+        out.append("| " + " | ".join([pol, "measured"] + [
+            "-" if v is None else f"{100 * v:.{digits}f}" for v in cells] +
+            [("-" if measured.avg(pol) is None else f"{100 * measured.avg(pol):.{digits}f}")]) + " |")
+    for name, (vals, avg) in paper.items():
+        out.append("| " + " | ".join([f"*{name}*", "*paper (reference)*"] +
+                                     [f"*{v:.{digits}f}*" for v in vals] + [f"*{avg:.{digits}f}*"]) + " |")
+    return "\n".join(out) + "\n"
+
+
+def reference_md(tables) -> str:
+    by = {t.title: t for t in tables}
+    parts = [_rows("LIBERO-Plus", PLUS_COLS, PLUS_NAMES, by.get("LIBERO-Plus"), PAPER_PLUS, 2),
+             _rows("LIBERO", LIBERO_COLS, SUITE_COLUMNS, by.get("LIBERO"), PAPER_LIBERO, 1)]
+    return "\n".join(parts) + ("Reference rows are the paper's reported numbers, not measured "
+                               "here. Policy names map: " + ", ".join(
+                                   f"{k} = {v}" for k, v in POLICY_NAMES.items()) + ".\n")

@@ -1,0 +1,122 @@
+"""The official LIBERO-Plus list: classification, counts, filters, prompts, plan."""
+
+import collections
+import json
+import re
+
+import pytest
+
+from bench import liberoplus as lp
+from bench.errors import BenchError
+from bench.plan import RunConfig, plan
+from tests.helpers import SHARED, run_bench
+
+FIXTURE = SHARED / "fixtures" / "liberoplus" / "task_classification.json"
+
+
+@pytest.fixture(scope="module")
+def official():
+    return json.loads(FIXTURE.read_text())
+
+
+def test_all_10030_dimensions_match_upstream_classification(official):
+    vs = lp.variants()
+    assert len(vs) == 10030
+    for v in vs:
+        ref = official[v["task_suite"]][v["id"] - 1]
+        assert ref["name"] == v["name"]
+        assert lp.CATEGORY[ref["category"]] == v["dimension"], v["name"]
+
+
+def protocol_table():
+    text = (SHARED / "PROTOCOL.md").read_text()
+    out = {}
+    for line in text.splitlines():
+        m = re.match(r"\| (libero_\w+) \| (\d+) \| (\d+) \| (\d+) \| (\d+) \| (\d+) \| (\d+) \| (\d+) \| (\d+) \|", line)
+        if m:
+            out[m.group(1)] = [int(x) for x in m.groups()[1:]]
+    return out
+
+
+def test_bench_list_equals_protocol_table():
+    p = run_bench("list", "--suite", "libero_plus", check=True)
+    expected = protocol_table()
+    assert len(expected) == 4
+    for suite, counts in expected.items():
+        assert f"| {suite} | " + " | ".join(map(str, counts)) + " |" in p.stdout
+    assert "| all | 1599 | 1550 | 1537 | 1142 | 1076 | 1601 | 1525 | 10030 |" in p.stdout
+
+
+def test_every_variant_has_a_base_libero_task():
+    from bench.suites import suite_tasks
+
+    for suite in lp.PLUS_SUITES:
+        names = {t.name for t in suite_tasks(suite)}
+        assert {v["base"] for v in lp.variants((suite,))} == names
+
+
+def test_sample_is_stratified_seeded_and_exact():
+    vs = lp.variants()
+    a = lp.stratified_sample(vs, 100)
+    b = lp.stratified_sample(vs, 100)
+    assert [v["name"] for v in a] == [v["name"] for v in b] and len(a) == 100
+    cells = collections.Counter((v["task_suite"], v["dimension"]) for v in a)
+    assert len(cells) == 28 and min(cells.values()) >= 1
+    with pytest.raises(BenchError, match="smaller than the 28"):
+        lp.stratified_sample(vs, 10)
+
+
+def test_filters(official):
+    vs = lp.select({"dimensions": "noise,camera", "task_suites": "libero_goal"})
+    assert len(vs) == 379 + 408
+    vs = lp.select({"classification": str(FIXTURE), "difficulty": "5", "dimensions": "robot"})
+    ref = [e for s in official.values() for e in s
+           if e["category"] == "Robot Initial States" and e["difficulty_level"] == 5]
+    assert len(vs) == len(ref) and all(v["difficulty"] == 5 for v in vs)
+    assert len(lp.select({"limit": 7})) == 7
+    with pytest.raises(BenchError, match="needs --classification"):
+        lp.select({"difficulty": "1"})
+    with pytest.raises(BenchError, match="unknown"):
+        lp.select({"dimensions": "camra"})
+
+
+def test_prompts_and_broken_rewrite_flag():
+    cfg = RunConfig(policy="noop", suite="libero_plus", extra={"task_suites": "libero_10",
+                                                               "dimensions": "language"})
+    specs = {s.variant["id"]: s for s in plan(cfg)}
+    broken = specs[1401]
+    assert broken.flags == "broken_rewrite"
+    assert broken.instruction.startswith("here are 20 variations of the given instruction")
+    assert sum(1 for s in specs.values() if s.flags) == 1
+    cfg = RunConfig(policy="noop", suite="libero_plus", extra={"task_suites": "libero_spatial",
+                                                               "dimensions": "noise", "limit": 1})
+    clean = plan(cfg)[0]
+    official = plan(RunConfig(policy="noop", suite="libero_plus",
+                              extra={**cfg.extra, "prompt_source": "official"}))[0]
+    assert "noise" not in clean.instruction and "view" not in clean.instruction
+    assert official.instruction.startswith(clean.instruction.split(" ")[0])
+    assert re.search(r"view 0 0 100 0 0 initstate 0 noise \d+$", official.instruction)
+    assert clean.episode_key != official.episode_key or clean.instruction != official.instruction
+
+
+def test_variant_realisation():
+    cfg = RunConfig(policy="noop", suite="libero_plus", seeds=(1, 2))
+    specs = plan(cfg)
+    assert len(specs) == 20060 and len({s.episode_key for s in specs}) == 20060
+    by = collections.defaultdict(list)
+    for s in specs:
+        by[s.dimension].append(s)
+    robot = by["robot"][0]
+    names = dict(robot.perturbations)
+    assert names["robot"]["mode"] == "liberoplus" and 1 <= names["robot"]["index"] <= 500
+    assert all(s.fidelity == "exact" for d in ("camera", "robot", "language", "noise")
+               for s in by[d])
+    assert all(s.fidelity == "substitute" for d in ("light", "background") for s in by[d])
+    lay = [s for s in by["layout"] if "_level" in s.task_name]
+    n_level = sum(1 for v in lp.variants() if "layout_level" in v)
+    assert n_level == 696 and len(lay) == 2 * n_level and all(s.fidelity == "exact" for s in lay)
+    assert all(s.scene.endswith(s.task_name + ".bddl") and s.init_states_file.endswith(".pruned_init")
+               for s in lay)
+    # In-place variants reuse the base scene: few scenes for many episodes.
+    inplace = [s for s in specs if s.dimension in ("camera", "robot", "noise", "language")]
+    assert len({s.scene for s in inplace}) == 40
