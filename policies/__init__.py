@@ -10,6 +10,14 @@ from bench.registry import Registry
 POLICIES = Registry("policy")
 POLICIES.register("noop", "policies.builtin:NoopPolicy", help="holds still, gripper open")
 POLICIES.register("random", "policies.builtin:RandomPolicy", help="seeded uniform random actions")
+POLICIES.register("fastwam", "policies.fastwam:FastWAMPolicy",
+                  help="Fast-WAM (yuanty/fastwam libero_uncond_2cam224.pt), fastwam protocol")
+POLICIES.register("fastwam_joint", "policies.fastwam:FastWAMJointPolicy",
+                  help="Fast-WAM-Joint (9-frame video rollout; bring --checkpoint)")
+POLICIES.register("dreamwam", "policies.dreamwam:DreamWAMPolicy",
+                  help="DreamWAM (hustvl/DreamWAM dreamwam_joint.pt), fastwam protocol")
+POLICIES.register("dreamwam_uncond", "policies.dreamwam:DreamWAMUncondPolicy",
+                  help="DreamWAM-uncond (hustvl/DreamWAM dreamwam_uncond.pt), no video rollout")
 
 
 def policy_class(name: str):

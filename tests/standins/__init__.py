@@ -1,0 +1,1 @@
+"""Tiny stand-in models for tests only (never used to report results)."""
