@@ -89,14 +89,14 @@ class LiberoEnv:
     def _snapshot(self) -> None:
         m = self.model
         self._pristine = {f: getattr(m, f).copy() for f in RESTORED_FIELDS if hasattr(m, f)}
-        self._pristine_tex = None
+        self._pristine_tex: dict[int, np.ndarray] = {}
 
     def edit_texture(self, tex_id: int, rgb: np.ndarray) -> None:
         """Replace a texture's pixels and upload it to the render context (restored on reset)."""
         m = self.model
-        if self._pristine_tex is None:
-            self._pristine_tex = m.tex_data.copy()
         adr, n = m.tex_adr[tex_id], m.tex_height[tex_id] * m.tex_width[tex_id] * m.tex_nchannel[tex_id]
+        if int(tex_id) not in self._pristine_tex:  # only the edited texture, not all of tex_data
+            self._pristine_tex[int(tex_id)] = m.tex_data[adr:adr + n].copy()
         m.tex_data[adr:adr + n] = np.asarray(rgb, dtype=np.uint8).reshape(-1)[:n]
         self._dirty_textures.add(int(tex_id))
         self._upload(int(tex_id))
@@ -113,8 +113,9 @@ class LiberoEnv:
         for f, v in self._pristine.items():
             getattr(m, f)[...] = v
         if self._dirty_textures:
-            m.tex_data[:] = self._pristine_tex
             for t in sorted(self._dirty_textures):
+                adr = m.tex_adr[t]
+                m.tex_data[adr:adr + self._pristine_tex[t].size] = self._pristine_tex[t]
                 self._upload(t)
             self._dirty_textures.clear()
 
@@ -175,7 +176,19 @@ class LiberoEnv:
             "gripper_qpos": np.array(r["robot0_gripper_qpos"]),
             "joint_pos": np.array(r["robot0_joint_pos"]),
             "instruction": self._instruction,
+            "privileged": self._privileged(),
         }
+
+    def _privileged(self) -> dict:
+        """Simulator ground truth for scripted baselines only (never for learned policies):
+        the BDDL goal and every object's and fixture's world position and quaternion (wxyz)."""
+        e = self._env.env
+        d = self.data
+        objects = {}
+        for name, bid in getattr(e, "obj_body_id", {}).items():
+            objects[name] = {"pos": d.xpos[bid].copy(), "quat": d.xquat[bid].copy()}
+        return {"goal": [list(g) for g in e.parsed_problem["goal_state"]], "objects": objects,
+                "eef_pos": np.array(self._raw_obs["robot0_eef_pos"])}
 
     def images(self) -> dict[str, np.ndarray]:
         """Upright uint8 HxWx3 images of the current state, after perturbation hooks."""
