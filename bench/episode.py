@@ -1,4 +1,4 @@
-"""run_episode(env, policy, spec) -> outcome: the published loop, in one screen.
+"""The published episode loop, in one screen, as a generator so K envs can run in lockstep.
 
 Non-obvious behaviours:
 - The first ``wait_steps`` steps send the no-op action while objects settle; the policy is not
@@ -41,7 +41,12 @@ def check_chunk(chunk) -> np.ndarray:
     return a
 
 
-def run_episode(env, policy, spec, init_state, perturbations=(), recorder=None) -> dict:
+def episode_steps(env, policy, spec, init_state, perturbations=(), recorder=None):
+    """Yields an observation whenever an action chunk is needed and expects it via ``send``.
+
+    Returns (StopIteration.value) the outcome dict. ``policy`` is only used for ``reset`` and
+    ``needs_images``; the caller evaluates it, alone or batched with other envs.
+    """
     t0 = time.perf_counter()
     obs, info = _phase("reset", env.reset, spec.seed,
                        {"init_state": init_state, "perturbations": perturbations,
@@ -60,8 +65,9 @@ def run_episode(env, policy, spec, init_state, perturbations=(), recorder=None) 
         if not plan:
             if policy.needs_images:
                 obs.update({f"{k}_image": v for k, v in _phase("render", env.images).items()})
+            obs["episode_key"] = spec.episode_key
             tp = time.perf_counter()
-            chunk = check_chunk(_phase("policy", policy.act, obs))
+            chunk = check_chunk((yield obs))
             policy_s += time.perf_counter() - tp
             plan.extend(chunk[: spec.replan_steps])
         obs, _, done, _, _ = _phase("step", env.step, plan.popleft())
@@ -73,3 +79,13 @@ def run_episode(env, policy, spec, init_state, perturbations=(), recorder=None) 
             break
     return {"success": int(success), "steps": steps, "instruction": instruction,
             "wall_s": round(time.perf_counter() - t0, 3), "policy_s": round(policy_s, 3)}
+
+
+def run_episode(env, policy, spec, init_state, perturbations=(), recorder=None) -> dict:
+    gen = episode_steps(env, policy, spec, init_state, perturbations, recorder)
+    try:
+        obs = next(gen)
+        while True:
+            obs = gen.send(_phase("policy", policy.act, obs))
+    except StopIteration as stop:
+        return stop.value

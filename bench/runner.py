@@ -153,6 +153,14 @@ class LocalExecutor:
         self.workers: dict[int, dict] = {}
         self.next_wid = 0
         self.attempts: collections.Counter = collections.Counter()
+        self.k = max(1, opts.envs_per_worker)
+        if self.k > 1:
+            from policies import policy_class
+
+            if not policy_class(cfg.policy).batched:
+                print(f"warning: policy {cfg.policy!r} does not accept a batch; "
+                      "--envs-per-worker falls back to 1", file=sys.stderr)
+                self.k = 1
 
     def spawn(self) -> None:
         from bench.worker import worker_main
@@ -163,7 +171,7 @@ class LocalExecutor:
         p = self.ctx.Process(target=worker_main, args=(wid, self.args, inbox, self.outbox),
                              daemon=True)
         p.start()
-        self.workers[wid] = {"proc": p, "inbox": inbox, "spec": None, "since": None,
+        self.workers[wid] = {"proc": p, "inbox": inbox, "specs": {}, "since": None,
                              "ready": False, "scene": None}
 
     def run(self, todo: list[EpisodeSpec]) -> None:
@@ -185,7 +193,8 @@ class LocalExecutor:
                     msg = None
                 if msg is not None:
                     remaining -= self.handle(msg)
-                remaining -= self.check_health()
+                else:  # only once the queue is drained, so a dead worker's last rows count
+                    remaining -= self.check_health()
         finally:
             for w in self.workers.values():
                 try:
@@ -216,13 +225,21 @@ class LocalExecutor:
 
     def assign(self) -> None:
         for w in self.workers.values():
-            if w["ready"] and w["spec"] is None:
-                spec = self.next_spec(w)
-                if spec is None:
+            if w["ready"] and not w["specs"]:
+                batch = []
+                while len(batch) < self.k:
+                    spec = self.next_spec(w)
+                    if spec is None:
+                        break
+                    self.attempts[spec.episode_key] += 1
+                    batch.append(spec)
+                    if not self.groups.get(spec.scene):
+                        break  # keep a batch within one scene
+                if not batch:
                     return
-                self.attempts[spec.episode_key] += 1
-                w["spec"], w["since"] = spec, time.time()
-                w["inbox"].put((spec.to_dict(), self.attempts[spec.episode_key]))
+                w["specs"] = {s.episode_key: s for s in batch}
+                w["since"] = time.time()
+                w["inbox"].put([(s.to_dict(), self.attempts[s.episode_key]) for s in batch])
 
     def handle(self, msg) -> int:
         kind, wid, payload = msg
@@ -236,8 +253,7 @@ class LocalExecutor:
         elif kind == "start":
             w["since"] = time.time()
         elif kind == "row":
-            spec = w["spec"]
-            w["spec"] = None
+            spec = w["specs"].pop(payload["episode_key"])
             return self.record(spec, payload)
         return 0
 
@@ -265,7 +281,7 @@ class LocalExecutor:
         settled = 0
         for wid, w in list(self.workers.items()):
             alive = w["proc"].is_alive()
-            hung = (w["spec"] is not None and w["since"] is not None
+            hung = (w["specs"] and w["since"] is not None
                     and time.time() - w["since"] > self.opts.episode_timeout)
             if alive and not hung:
                 continue
@@ -276,16 +292,15 @@ class LocalExecutor:
             else:
                 reason = f"worker: process died (exit code {w['proc'].exitcode})"
             del self.workers[wid]
-            if w["spec"] is not None:
-                spec = w["spec"]
+            for spec in w["specs"].values():
                 row = base_row(spec)
                 row.update(status="error", error=reason, attempt=self.attempts[spec.episode_key],
                            protocol=self.cfg.protocol, worker=wid, success="", steps="",
                            wall_s=round(time.time() - w["since"], 3))
                 settled += self.record(spec, row)
-            elif not w["ready"]:
+            if not w["ready"] and not w["specs"]:
                 raise BenchError(f"a worker died while starting ({reason}); run with --workers 1 "
                                  "to see its error")
-            if any(self.groups.values()) or any(x["spec"] for x in self.workers.values()):
+            if any(self.groups.values()) or any(x["specs"] for x in self.workers.values()):
                 self.spawn()
         return settled

@@ -49,16 +49,17 @@ class Worker:
         self.render_every_step = render_every_step
         self.wid = wid
         self.envs: collections.OrderedDict = collections.OrderedDict()
+        self.slots = 1
         self._init_cache: dict = {}
 
-    def env_for(self, spec: EpisodeSpec):
+    def env_for(self, spec: EpisodeSpec, slot: int = 0):
         from bench.env import LiberoEnv
 
-        key = (spec.scene, spec.image_size)
+        key = (spec.scene, spec.image_size, slot)
         if key in self.envs:
             self.envs.move_to_end(key)
             return self.envs[key]
-        while len(self.envs) >= MAX_SCENES:
+        while len(self.envs) >= max(MAX_SCENES, self.slots):
             _, old = self.envs.popitem(last=False)
             old.close()
         try:
@@ -69,8 +70,8 @@ class Worker:
         self.envs[key] = env
         return env
 
-    def drop_env(self, spec: EpisodeSpec) -> None:
-        env = self.envs.pop((spec.scene, spec.image_size), None)
+    def drop_env(self, spec: EpisodeSpec, slot: int = 0) -> None:
+        env = self.envs.pop((spec.scene, spec.image_size, slot), None)
         if env is not None:
             env.close()
 
@@ -87,25 +88,24 @@ class Worker:
 
         out = []
         for name, params in spec.perturbations:
-            p = PERTURBATIONS.get(name)(**params)
-            out.append((p, p.sample(spec_rng(spec, name))))
+            try:
+                p = PERTURBATIONS.get(name)(**params)
+                out.append((p, p.sample(spec_rng(spec, name))))
+            except Exception as e:
+                raise EpisodeError("perturb", f"{type(e).__name__}: {e}") from e
         return out
 
-    def run(self, spec: EpisodeSpec, attempt: int = 1) -> dict:
-        from bench.episode import run_episode
+    def start(self, spec: EpisodeSpec, attempt: int, slot: int = 0) -> dict:
+        """Build what the episode needs; returns its slot state (row, generator, first obs)."""
+        from bench.episode import episode_steps
 
         row = base_row(spec)
         row.update(attempt=attempt, protocol=self.protocol, worker=self.wid)
-        t0 = time.perf_counter()
-        recorder = None
+        st = {"spec": spec, "row": row, "slot": slot, "t0": time.perf_counter(), "gen": None,
+              "obs": None, "recorder": None}
         try:
-            env = self.env_for(spec)
-            try:
-                perts = self.perturbations(spec)
-            except BenchError:
-                raise
-            except Exception as e:
-                raise EpisodeError("perturb", f"{type(e).__name__}: {e}") from e
+            env = self.env_for(spec, slot)
+            perts = self.perturbations(spec)
             if perts:
                 row["variant"] = canonical_json({p.name: r for p, r in perts})
                 levels = [p.level(r) for p, r in perts if p.level(r) is not None]
@@ -113,22 +113,72 @@ class Worker:
             if self.video_dir:
                 from bench.video import Recorder
 
-                recorder = Recorder(self.video_dir, spec)
-            out = run_episode(env, self.policy, spec, self.init_state(spec), perts, recorder)
-            row.update(out, status="ok", error="")
-            if recorder:
-                recorder.close(bool(out["success"]))
+                st["recorder"] = Recorder(self.video_dir, spec)
+            st["gen"] = episode_steps(env, self.policy, spec, self.init_state(spec), perts,
+                                      st["recorder"])
+            self.advance(st, None)
         except (EpisodeError, BenchError) as e:
-            phase = getattr(e, "phase", "config")
-            if phase in ("env_build", "reset", "step", "render", "sim_unstable"):
-                self.drop_env(spec)
-            row.update(status="error", error=str(e)[:500], success="", steps="",
-                       wall_s=round(time.perf_counter() - t0, 3))
-            if recorder:
-                recorder.abort()
-        row["finished_at"] = datetime.datetime.now(datetime.timezone.utc).isoformat(
+            self.fail(st, e)
+        return st
+
+    def advance(self, st: dict, chunk) -> None:
+        """Send a chunk (None to start); leaves st["obs"] set while the episode needs actions."""
+        try:
+            st["obs"] = next(st["gen"]) if chunk is None else st["gen"].send(chunk)
+        except StopIteration as stop:
+            st["obs"] = None
+            out = stop.value
+            st["row"].update(out, status="ok", error="")
+            if st["recorder"]:
+                st["recorder"].close(bool(out["success"]))
+            self.finish(st)
+        except (EpisodeError, BenchError) as e:
+            self.fail(st, e)
+
+    def fail(self, st: dict, e: Exception) -> None:
+        phase = getattr(e, "phase", "config")
+        if phase in ("env_build", "reset", "step", "render", "sim_unstable"):
+            self.drop_env(st["spec"], st["slot"])
+        st["obs"] = None
+        st["row"].update(status="error", error=str(e)[:500], success="", steps="",
+                         wall_s=round(time.perf_counter() - st["t0"], 3))
+        if st["recorder"]:
+            st["recorder"].abort()
+        self.finish(st)
+
+    @staticmethod
+    def finish(st: dict) -> None:
+        st["row"]["finished_at"] = datetime.datetime.now(datetime.timezone.utc).isoformat(
             timespec="seconds")
-        return row
+        st["done"] = True
+
+    def run(self, spec: EpisodeSpec, attempt: int = 1) -> dict:
+        return self.run_batch([(spec, attempt)])[0]
+
+    def run_batch(self, items: list) -> list[dict]:
+        """K episodes in lockstep: one policy call per round for every env that needs a chunk."""
+        from bench.episode import _phase
+
+        states = [self.start(spec, attempt, slot) for slot, (spec, attempt) in enumerate(items)]
+        while True:
+            pending = [st for st in states if st["obs"] is not None]
+            if not pending:
+                break
+            try:
+                if len(pending) == 1 or not self.policy.batched:
+                    chunks = [_phase("policy", self.policy.act, st["obs"]) for st in pending]
+                else:
+                    chunks = _phase("policy", self.policy.act_batch, [st["obs"] for st in pending])
+                    if len(chunks) != len(pending):
+                        raise EpisodeError("policy", f"act_batch returned {len(chunks)} chunks "
+                                           f"for {len(pending)} observations")
+            except EpisodeError as e:
+                for st in pending:
+                    self.fail(st, e)
+                continue
+            for st, chunk in zip(pending, chunks):
+                self.advance(st, chunk)
+        return [st["row"] for st in states]
 
     def close(self):
         for env in self.envs.values():
@@ -155,8 +205,9 @@ def worker_main(wid: int, args: dict, inbox, outbox) -> None:
         msg = inbox.get()
         if msg is None:
             break
-        spec_dict, attempt = msg
-        spec = EpisodeSpec.from_dict(spec_dict)
-        outbox.put(("start", wid, spec.episode_key))
-        outbox.put(("row", wid, worker.run(spec, attempt)))
+        items = [(EpisodeSpec.from_dict(d), attempt) for d, attempt in msg]
+        worker.slots = max(worker.slots, len(items))
+        outbox.put(("start", wid, [s.episode_key for s, _ in items]))
+        for row in worker.run_batch(items):
+            outbox.put(("row", wid, row))
     worker.close()
