@@ -1,0 +1,261 @@
+"""Noise: image corruptions on the agentview image (and the wrist image with ``wrist=true``).
+
+Kinds: the five LIBERO-Plus ones (``code`` 1-50: 1-10 motion_blur, 11-20 gaussian_blur, 21-30
+zoom_blur, 31-40 fog, 41-50 glass_blur, severity = code mod 10, 10 for multiples of 10) with
+LIBERO-Plus's per-severity constants, plus ImageNet-C's gaussian_noise, jpeg, brightness and
+contrast (5 severities). ``level`` L means severity 2L for the 10-severity kinds, L for the others.
+Without ``kind`` or ``code`` the kind is drawn from the five LIBERO-Plus kinds.
+
+Non-obvious behaviours:
+- LIBERO-Plus corrupts the *raw* render, which is upside down, before the eval flips it. Our
+  images are upright. Blurs with a symmetric kernel (gaussian, fog's additive map, brightness,
+  contrast, jpeg up to block alignment) do not care. Motion blur does (ImageMagick's kernel is
+  one-sided: the streak would point the other way), and so, by half a pixel, do zoom blur's
+  floor-centred crop and glass blur's shift range [-d, d-1] and its 224 bound. Those three are
+  computed on the flipped image and flipped back, so their pixels match upstream's orientation.
+- ``legacy_sizes`` (default true: the wheel and the paper) keeps upstream's hard-coded sizes:
+  fog's 256x256 plasma map cropped to the image, and glass blur's shuffle over raw rows/cols
+  d+1..224-d only (clipped to the image; upstream crashes on images under 224 there). false uses
+  the real image size (upstream after its 2025-11 fix).
+- Randomness (motion angle, fog map, glass shifts, gaussian noise) comes from the episode's frame
+  generator, not the global ``np.random``: same episode, same corruption sequence.
+- Glass blur's pixel shuffle is one vectorised gather per iteration; upstream's sequential loop
+  can also move an already-moved pixel again. The shifts' distribution is the same.
+- Motion blur reimplements ImageMagick's MotionBlurImage kernel (width 2*ceil(radius)+1 taps,
+  Gaussian weights exp(-i^2 / 2 sigma^2), offsets rounded along the angle) with cv2.filter2D and
+  edge pixels repeated; zoom blur reproduces scipy.ndimage.zoom's corner-aligned mapping with
+  cv2.warpAffine.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from perturbations._util import fail, get_bool, get_choice, get_int, get_level
+from perturbations.base import Perturbation
+
+CODE_KINDS = ("motion_blur", "gaussian_blur", "zoom_blur", "fog", "glass_blur")
+KINDS = CODE_KINDS + ("gaussian_noise", "jpeg", "brightness", "contrast")
+SEVERITIES = {k: 10 for k in CODE_KINDS} | {k: 5 for k in KINDS[5:]}
+
+MOTION = ((5, 2), (8, 3), (10, 4), (12, 5), (15, 6), (18, 8), (20, 10), (25, 12), (30, 15), (35, 20))
+ZOOM = ((1, 1.11, .01), (1, 1.16, .01), (1, 1.21, .02), (1, 1.26, .02), (1, 1.31, .03),
+        (1, 1.36, .01), (1, 1.41, .01), (1, 1.46, .02), (1, 1.51, .02), (1, 1.56, .03))
+FOG = ((0.5, 3), (1.0, 2.8), (1.5, 2.5), (2.0, 2.2), (2.5, 2.0), (3.0, 1.8), (3.5, 1.6), (4.0, 1.5),
+       (4.5, 1.4), (5.0, 1.3))
+GLASS = ((0.5, 1, 3), (0.7, 1, 3), (0.9, 2, 3), (1.0, 2, 2), (1.1, 3, 2), (1.3, 3, 2), (1.5, 4, 2),
+         (1.8, 4, 2), (2.2, 5, 1), (2.5, 5, 1))
+NOISE_STD = (0.08, 0.12, 0.18, 0.26, 0.38)
+JPEG_Q = (25, 18, 15, 10, 7)
+BRIGHT = (0.1, 0.2, 0.3, 0.4, 0.5)
+CONTRAST = (0.4, 0.3, 0.2, 0.1, 0.05)
+
+
+def code_to_kind(code: int) -> tuple[str, int]:
+    """LIBERO-Plus ``_noise_N`` -> (kind, severity 1-10)."""
+    if not 1 <= code <= 50:
+        raise ValueError(f"noise code must be in 1..50, got {code}")
+    return CODE_KINDS[(code - 1) // 10], (code - 1) % 10 + 1
+
+
+def _to_u8(x: np.ndarray) -> np.ndarray:
+    """clip(x, 0, 1) * 255 truncated to uint8, as upstream's ``.astype(np.uint8)``."""
+    return (np.clip(x, 0, 1) * 255).astype(np.uint8)
+
+
+def _gauss(x: np.ndarray, sigma: float) -> np.ndarray:
+    """skimage.filters.gaussian (mode='nearest', truncate=4) on a float image."""
+    r = int(4.0 * sigma + 0.5)
+    return cv2.GaussianBlur(x, (2 * r + 1, 2 * r + 1), sigma, borderType=cv2.BORDER_REPLICATE)
+
+
+def motion_kernel(radius: float, sigma: float, angle: float) -> np.ndarray:
+    """ImageMagick's one-sided motion kernel as a dense correlation kernel (raw orientation)."""
+    width = int(2 * math.ceil(radius) + 1)
+    i = np.arange(width, dtype=np.float64)
+    k = np.exp(-(i * i) / (2 * sigma * sigma))
+    k /= k.sum()
+    px, py = width * math.sin(math.radians(angle)), width * math.cos(math.radians(angle))
+    hyp = math.hypot(px, py)
+    ox = np.ceil(i * py / hyp - 0.5).astype(int)
+    oy = np.ceil(i * px / hyp - 0.5).astype(int)
+    c = width
+    kern = np.zeros((2 * width + 1, 2 * width + 1), np.float32)
+    np.add.at(kern, (c + oy, c + ox), k)
+    return kern
+
+
+def motion_blur(raw: np.ndarray, sev: int, rng) -> np.ndarray:
+    radius, sigma = MOTION[sev - 1]
+    kern = motion_kernel(radius, sigma, rng.uniform(-45, 45))
+    return cv2.filter2D(raw, -1, kern, borderType=cv2.BORDER_REPLICATE)
+
+
+def gaussian_blur(img: np.ndarray, sev: int, rng) -> np.ndarray:
+    return _to_u8(_gauss(img.astype(np.float32) / 255, float(sev)))
+
+
+def zoom_blur(raw: np.ndarray, sev: int, rng) -> np.ndarray:
+    h, w = raw.shape[:2]
+    x = raw.astype(np.float32) / 255
+    acc = np.zeros_like(x)
+    zooms = np.arange(*ZOOM[sev - 1])
+    for z in zooms:
+        ch = int(math.ceil(h / z))
+        top = (h - ch) // 2
+        out = int(round(ch * z))
+        trim = (out - h) // 2
+        s = (ch - 1) / (out - 1)  # scipy.ndimage.zoom maps corners to corners
+        m = np.array([[s, 0, top + trim * s], [0, s, top + trim * s]], np.float64)
+        acc += cv2.warpAffine(x, m, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                              borderMode=cv2.BORDER_REPLICATE)
+    return _to_u8((x + acc) / (len(zooms) + 1))
+
+
+def plasma_fractal(rng, mapsize: int = 256, decay: float = 3.0) -> np.ndarray:
+    """Diamond-square height map in [0, 1] (ImageNet-C's, with its wibble*U(-wibble, wibble))."""
+    a = np.zeros((mapsize, mapsize), np.float64)
+    step, wibble = mapsize, 100.0
+
+    def noisy_mean(s):
+        return s / 4 + wibble * rng.uniform(-wibble, wibble, s.shape)
+
+    while step >= 2:
+        half = step // 2
+        corners = a[0::step, 0::step]
+        sq = corners + np.roll(corners, -1, axis=0)
+        sq = sq + np.roll(sq, -1, axis=1)
+        a[half::step, half::step] = noisy_mean(sq)
+        centres = a[half::step, half::step]
+        corners = a[0::step, 0::step]
+        a[0::step, half::step] = noisy_mean(centres + np.roll(centres, 1, axis=0)
+                                            + corners + np.roll(corners, -1, axis=1))
+        a[half::step, 0::step] = noisy_mean(centres + np.roll(centres, 1, axis=1)
+                                            + corners + np.roll(corners, -1, axis=0))
+        step //= 2
+        wibble /= decay
+    a -= a.min()
+    return a / a.max()
+
+
+def fog(img: np.ndarray, sev: int, rng, legacy: bool = True) -> np.ndarray:
+    a, decay = FOG[sev - 1]
+    h, w = img.shape[:2]
+    size = 1 << max(1, math.ceil(math.log2(max(h, w))))  # the power of two covering the image
+    if legacy:
+        size = max(size, 256)
+    x = img.astype(np.float32) / 255
+    m = x.max()
+    x = x + a * plasma_fractal(rng, size, decay)[:h, :w, None].astype(np.float32)
+    return _to_u8(x * m / (m + a))
+
+
+def glass_blur(raw: np.ndarray, sev: int, rng, legacy: bool = True) -> np.ndarray:
+    sigma, d, iters = GLASS[sev - 1]
+    h, w = raw.shape[:2]
+    x = _to_u8(_gauss(raw.astype(np.float32) / 255, sigma))
+    hl, wl = (min(224, h), min(224, w)) if legacy else (h, w)
+    rows = np.arange(d + 1, hl - d + 1)  # upstream: range(H - d, d, -1)
+    cols = np.arange(d + 1, wl - d + 1)
+    if rows.size and cols.size:
+        rr, cc = np.meshgrid(rows, cols, indexing="ij")
+        dst = (rr * w + cc).ravel()
+        flat = x.reshape(-1, x.shape[2])
+        for _ in range(iters):
+            dxy = rng.integers(-d, d, size=(2, dst.size))  # randint: high exclusive
+            sy = np.clip(rr.ravel() + dxy[1], 0, h - 1)
+            sx = np.clip(cc.ravel() + dxy[0], 0, w - 1)
+            flat[dst] = flat[sy * w + sx]
+    return _to_u8(_gauss(x.astype(np.float32) / 255, sigma))
+
+
+def gaussian_noise(img, sev, rng):
+    x = img.astype(np.float32) / 255
+    return _to_u8(x + rng.standard_normal(x.shape, dtype=np.float32) * NOISE_STD[sev - 1])
+
+
+def jpeg(img, sev, rng):
+    ok, buf = cv2.imencode(".jpg", img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, JPEG_Q[sev - 1]])
+    return cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1].copy()
+
+
+def brightness(img, sev, rng):
+    """ImageNet-C: V += c in HSV. For fixed hue and saturation RGB is linear in V, so each pixel
+    is scaled by (V + c) / V (a 256-entry table over V = max channel); black becomes grey c."""
+    v = np.arange(256, dtype=np.float32) / 255
+    vn = np.minimum(v + BRIGHT[sev - 1], 1.0)
+    scale = np.where(v > 0, vn / np.maximum(v, 1e-12), 0).astype(np.float32)
+    vmax = img.max(axis=2)
+    out = img * scale[vmax][..., None] / 255
+    out[vmax == 0] = vn[0]
+    return _to_u8(out)
+
+
+def contrast(img, sev, rng):
+    x = img.astype(np.float32) / 255
+    mean = x.mean(axis=(0, 1), keepdims=True)
+    return _to_u8((x - mean) * CONTRAST[sev - 1] + mean)
+
+
+# kind -> (function, computed in raw orientation, takes legacy flag)
+FUNCS = {"motion_blur": (motion_blur, True, False), "gaussian_blur": (gaussian_blur, False, False),
+         "zoom_blur": (zoom_blur, True, False), "fog": (fog, False, True),
+         "glass_blur": (glass_blur, True, True), "gaussian_noise": (gaussian_noise, False, False),
+         "jpeg": (jpeg, False, False), "brightness": (brightness, False, False),
+         "contrast": (contrast, False, False)}
+
+
+def corrupt(img: np.ndarray, kind: str, severity: int, rng: np.random.Generator,
+            legacy_sizes: bool = True) -> np.ndarray:
+    """Corrupt one upright uint8 HxWx3 image; returns a new array."""
+    fn, raw, takes_legacy = FUNCS[kind]
+    x = np.ascontiguousarray(img[::-1, ::-1]) if raw else img
+    out = fn(x, severity, rng, legacy_sizes) if takes_legacy else fn(x, severity, rng)
+    return np.ascontiguousarray(out[::-1, ::-1]) if raw else out
+
+
+class NoisePerturbation(Perturbation):
+    """Image corruptions (LIBERO-Plus codes 1-50 and ImageNet-C kinds) on the agentview image."""
+
+    name = "noise"
+    dimension = "noise"
+    visual_only = True
+    params_schema = {"level": int, "kind": str, "code": int, "wrist": bool, "legacy_sizes": bool}
+
+    def __init__(self, **params):
+        super().__init__(**params)
+        self._kind = get_choice(self, params, "kind", KINDS)
+        self._code = get_int(self, params, "code", 1, 50)
+        self._wrist = get_bool(self, params, "wrist", False)
+        self._legacy = get_bool(self, params, "legacy_sizes", True)
+        self._level = get_level(self, params, default=None if self._code else 3)
+        if self._code is not None:
+            kind, sev = code_to_kind(self._code)
+            if self._kind not in (None, kind):
+                fail(self, f"code {self._code} is {kind}, not {self._kind}")
+            if "level" in params and self._level != math.ceil(sev / 2):
+                fail(self, f"code {self._code} is severity {sev} (level {math.ceil(sev / 2)}), "
+                           f"not level {self._level}")
+            self._kind, self._sev, self._level = kind, sev, math.ceil(sev / 2)
+
+    def sample(self, rng: np.random.Generator) -> dict:
+        kind = self._kind or CODE_KINDS[int(rng.integers(len(CODE_KINDS)))]
+        sev = self._sev if self._code else (2 * self._level if SEVERITIES[kind] == 10
+                                            else self._level)
+        out = {"level": self._level, "kind": kind, "severity": sev, "wrist": self._wrist}
+        if kind in CODE_KINDS:
+            out["code"] = CODE_KINDS.index(kind) * 10 + sev
+        if kind in ("fog", "glass_blur"):
+            out["legacy_sizes"] = self._legacy
+        return out
+
+    def observation(self, images: dict, realised: dict, rng: np.random.Generator) -> dict:
+        out = dict(images)
+        for key in ("agentview", "wrist") if realised.get("wrist") else ("agentview",):
+            if key in out:
+                out[key] = corrupt(out[key], realised["kind"], realised["severity"], rng,
+                                   realised.get("legacy_sizes", True))
+        return out
