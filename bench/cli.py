@@ -95,7 +95,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--video", action="store_true", help="one mp4 per episode")
     r.add_argument("--hard-reset", action="store_true", help="robosuite hard reset (slow)")
     r.add_argument("--executor", choices=["local", "ray"], default="local")
-    r.add_argument("--ray-address")
+    r.add_argument("--ray-address", help="ray://HOST:10001 or HOST:6379 of a running cluster")
+    r.add_argument("--ray-policy-actors", type=int, default=0,
+                   help="put the policy in N shared actors (one GPU each where available)")
     r.add_argument("--quiet", action="store_true")
     _add_liberoplus_args(r)
 
@@ -167,7 +169,7 @@ def cmd_run(a) -> int:
                        episode_timeout=a.episode_timeout, video=a.video,
                        retry_errors=a.retry_errors, hard_reset=a.hard_reset, command=tuple(sys.argv),
                        quiet=a.quiet, executor=a.executor, ray_address=a.ray_address,
-                       envs_per_worker=a.envs_per_worker)
+                       ray_policy_actors=a.ray_policy_actors, envs_per_worker=a.envs_per_worker)
     print(f"run dir: {out}", file=sys.stderr)
     summary = run(cfg, opts)
     print(summary.line(), file=sys.stderr)

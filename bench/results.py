@@ -155,6 +155,14 @@ class RunDir:
                 raise SpecMismatch(
                     f"{self.path} holds a run with a different config (differs in: "
                     f"{', '.join(diff)}); rerun with the same options to resume, or pass a new --out")
+            old_fp, new_fp = old.get("fingerprint"), manifest_extra.get("fingerprint")
+            if old_fp and new_fp and old_fp != new_fp:
+                diff = {k: (old_fp.get(k), new_fp.get(k)) for k in sorted(set(old_fp) | set(new_fp))
+                        if old_fp.get(k) != new_fp.get(k)}
+                raise SpecMismatch(
+                    f"{self.path} was written in another environment (run dir vs now: {diff}); "
+                    "rows from different versions or renderers must not mix: resume with the "
+                    "same environment or pass a new --out")
         elif any(self.path.glob("episodes*.csv")):
             raise BenchError(f"{self.path} has episode rows but no manifest.json; it is not a run "
                              "dir of this harness: choose another --out")

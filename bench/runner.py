@@ -40,6 +40,7 @@ class ExecOptions:
     quiet: bool = False
     executor: str = "local"
     ray_address: str | None = None
+    ray_policy_actors: int = 0
     envs_per_worker: int = 1
 
 
@@ -109,6 +110,11 @@ def run(cfg: RunConfig, opts: ExecOptions) -> Summary:
                 "policy": {"name": cfg.policy, "class": f"{pcls.__module__}.{pcls.__name__}",
                            "declared_protocol": pcls.protocol, "config": cfg.policy_config},
                 "renderer": os.environ.get("MUJOCO_GL") or "auto"}
+    from bench.ray_executor import fingerprint
+
+    setup_gl()  # the renderer is part of the environment fingerprint
+    manifest["renderer"] = os.environ.get("MUJOCO_GL")
+    manifest["fingerprint"] = fingerprint()
     done = rd.open(cfg.as_dict(), manifest)
     try:
         todo = [s for s in specs if s.episode_key not in done
@@ -116,7 +122,7 @@ def run(cfg: RunConfig, opts: ExecOptions) -> Summary:
         summary = Summary(planned=len(specs), skipped=len(specs) - len(todo))
         if not todo:
             return summary
-        backend = setup_gl()
+        backend = os.environ.get("MUJOCO_GL", "")
         t0 = time.time()
         if opts.executor == "ray":
             from bench.ray_executor import run_ray

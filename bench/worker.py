@@ -39,10 +39,11 @@ def base_row(spec: EpisodeSpec) -> dict:
 
 class Worker:
     def __init__(self, policy_name: str, policy_config: dict, protocol: str, video_dir=None,
-                 hard_reset: bool = False, render_every_step: bool = False, wid: int = 0):
+                 hard_reset: bool = False, render_every_step: bool = False, wid: int = 0,
+                 policy=None):
         from policies import make_policy
 
-        self.policy = make_policy(policy_name, policy_config)
+        self.policy = policy if policy is not None else make_policy(policy_name, policy_config)
         self.protocol = protocol
         self.video_dir = video_dir
         self.hard_reset = hard_reset

@@ -72,3 +72,15 @@ def test_foreign_dir_is_refused(tmp_path):
     (d / "manifest.json").write_text("{not json")
     with pytest.raises(BenchError, match="corrupt"):
         RunDir(d).open({"a": 1}, {})
+
+
+def test_other_environment_is_refused(tmp_path):
+    fp = {"mujoco": "3.3.2", "renderer": "egl"}
+    rd = RunDir(tmp_path / "r")
+    rd.open({"a": 1}, {"fingerprint": fp})
+    rd.close()
+    with pytest.raises(SpecMismatch, match="another environment.*renderer"):
+        RunDir(tmp_path / "r").open({"a": 1}, {"fingerprint": {**fp, "renderer": "osmesa"}})
+    rd = RunDir(tmp_path / "r")
+    rd.open({"a": 1}, {"fingerprint": dict(fp)})
+    rd.close()
