@@ -18,9 +18,21 @@ POLICIES.register("dreamwam", "policies.dreamwam:DreamWAMPolicy",
                   help="DreamWAM (hustvl/DreamWAM dreamwam_joint.pt), fastwam protocol")
 POLICIES.register("dreamwam_uncond", "policies.dreamwam:DreamWAMUncondPolicy",
                   help="DreamWAM-uncond (hustvl/DreamWAM dreamwam_uncond.pt), no video rollout")
+POLICIES.register("remote", "policies.remote:RemotePolicy",
+                  help="any openpi websocket server: --url ws://HOST:PORT")
 
 
 def policy_class(name: str):
+    """A registered name, or "package.module:Class" for a policy that is not registered."""
+    if ":" in name and name not in POLICIES:
+        import importlib
+
+        module, _, attr = name.partition(":")
+        try:
+            return getattr(importlib.import_module(module), attr)
+        except (ImportError, AttributeError) as e:
+            raise BenchError(f"Cannot load policy {name!r}: {e}. Give a registered name "
+                             f"({', '.join(POLICIES.names())}) or an importable module:Class") from None
     return POLICIES.get(name)
 
 

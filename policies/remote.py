@@ -1,0 +1,203 @@
+"""``remote``: any policy served over the openpi websocket protocol (``bench serve``, openpi).
+
+Wire: connect (``Authorization: Api-Key ...`` if a key is set), read the metadata frame, then per
+query send an observation dict and read ``{"actions": [H, 7], ...}``; a text frame is an error.
+
+Non-obvious behaviours:
+- Defaults are openpi's LIBERO client: ``observation/image``, ``observation/wrist_image`` (uint8,
+  resized client-side to 224 with openpi's resize_with_pad; ``send_size=0`` sends as rendered),
+  ``observation/state`` (8-D float64: eef pos, axis-angle, gripper qpos) and ``prompt``.
+- A lost connection fails the episode with an EpisodeError (the runner retries the episode from
+  its reset, so no episode continues on a half-broken stream); ``reset`` and the constructor
+  (re)connect with bounded exponential backoff and then give up with a clear message.
+- The API key is best given through ``$BENCH_API_KEY``: a policy arg lands in the run's manifest.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from typing import Any
+
+import numpy as np
+
+from bench.errors import BenchError, EpisodeError
+from policies import codec
+from policies.base import EpisodeInfo, Policy
+from policies.wam import proprio_state
+
+DEFAULT_KEYS = {"image_key": "observation/image", "wrist_key": "observation/wrist_image",
+                "state_key": "observation/state", "prompt_key": "prompt"}
+
+
+def resize_with_pad(img: np.ndarray, size: int) -> np.ndarray:
+    """openpi_client.image_tools.resize_with_pad for one uint8 image (PIL bilinear, zero pad)."""
+    h, w = img.shape[:2]
+    if (h, w) == (size, size):
+        return img
+    from policies.wam import _pil
+
+    Image = _pil()
+    ratio = max(w / size, h / size)
+    rw, rh = int(w / ratio), int(h / ratio)
+    small = Image.fromarray(np.ascontiguousarray(img)).resize((rw, rh), Image.BILINEAR)
+    out = Image.new(small.mode, (size, size), 0)
+    out.paste(small, ((size - rw) // 2, (size - rh) // 2))
+    return np.asarray(out)
+
+
+def ws_connect(url: str, **kw):
+    """websockets' sync connect, without proxies or compression, on websockets 12 to 17."""
+    import inspect
+
+    from websockets.sync.client import connect
+
+    params = inspect.signature(connect).parameters
+    extra = {k: v for k, v in (("proxy", None), ("legacy", True)) if k in params}
+    return connect(url, compression=None, **extra, **kw)
+
+
+class RemotePolicy(Policy):
+    """A policy behind an openpi websocket server: --url ws://HOST:PORT [api_key via env]."""
+
+    name = "remote"
+
+    def __init__(self, url: str = "", api_key: str | None = None,
+                 image_key: str = DEFAULT_KEYS["image_key"],
+                 wrist_key: str = DEFAULT_KEYS["wrist_key"],
+                 state_key: str = DEFAULT_KEYS["state_key"],
+                 prompt_key: str = DEFAULT_KEYS["prompt_key"], send_size: int = 224,
+                 timeout: float = 120.0, retries: int = 4, backoff: float = 0.5,
+                 max_frame_bytes: int = 64 << 20, **config: Any):
+        super().__init__(url=url, image_key=image_key, wrist_key=wrist_key, state_key=state_key,
+                         prompt_key=prompt_key, send_size=int(send_size), timeout=float(timeout),
+                         retries=int(retries), backoff=float(backoff),
+                         max_frame_bytes=int(max_frame_bytes), **config)
+        if config:
+            raise ValueError(f"unknown policy arg(s) {', '.join(sorted(config))}")
+        if not url.startswith(("ws://", "wss://")):
+            raise BenchError(f"remote needs --url ws://HOST:PORT, got {url!r}")
+        if int(send_size) < 0 or int(retries) < 0 or float(timeout) <= 0:
+            raise ValueError("send_size and retries must be >= 0 and timeout > 0")
+        self.url, self.keys = url, (image_key, wrist_key, state_key, prompt_key)
+        self.api_key = api_key or os.environ.get("BENCH_API_KEY") or None
+        self.send_size, self.timeout = int(send_size), float(timeout)
+        self.retries, self.backoff, self.max_frame = int(retries), float(backoff), max_frame_bytes
+        self._conn = None
+        self.server_metadata: dict = {}
+        try:
+            self._connect()
+        except EpisodeError as e:
+            raise BenchError(e.message) from None
+
+    # --- connection ---------------------------------------------------------------------------
+    def _connect_once(self):
+        headers = {"Authorization": f"Api-Key {self.api_key}"} if self.api_key else None
+        conn = ws_connect(self.url, max_size=self.max_frame, additional_headers=headers,
+                          open_timeout=self.timeout)
+        first = conn.recv(timeout=self.timeout)
+        if isinstance(first, str):
+            conn.close()
+            raise BenchError(f"server {self.url} refused: {first.strip()[-300:]}")
+        md = codec.decode(first)
+        if not isinstance(md, dict):
+            conn.close()
+            raise BenchError(f"server {self.url} sent metadata of type {type(md).__name__}, "
+                             "expected a map")
+        return conn, md
+
+    def _connect(self) -> None:
+        """Connect with bounded exponential backoff; EpisodeError when every try failed."""
+        from websockets.exceptions import InvalidStatus
+
+        last: Exception | None = None
+        for attempt in range(self.retries + 1):
+            if attempt:
+                time.sleep(self.backoff * 2 ** (attempt - 1))
+            try:
+                self._conn, self.server_metadata = self._connect_once()
+                return
+            except InvalidStatus as e:  # 401 / 403 etc.: retrying will not help
+                raise BenchError(f"server {self.url} rejected the connection: HTTP "
+                                 f"{e.response.status_code} (wrong or missing API key?)") from None
+            except BenchError:
+                raise
+            except codec.DecodeError as e:
+                raise BenchError(f"server {self.url} sent a malformed metadata frame: {e}") from None
+            except Exception as e:  # refused, reset, timeout: retry
+                last = e
+        raise EpisodeError("policy", f"cannot connect to {self.url} after {self.retries + 1} tries "
+                                     f"({type(last).__name__}: {last}); is the server running?")
+
+    def _drop(self) -> None:
+        if self._conn is not None:
+            try:
+                self._conn.close()
+            except Exception:
+                pass
+        self._conn = None
+
+    # --- policy -------------------------------------------------------------------------------
+    def reset(self, episode: EpisodeInfo) -> None:
+        if self._conn is None:
+            self._connect()
+
+    def observation(self, obs: dict) -> dict:
+        ik, wk, sk, pk = self.keys
+        img, wrist = obs["agentview_image"], obs["wrist_image"]
+        if self.send_size:
+            img, wrist = resize_with_pad(img, self.send_size), resize_with_pad(wrist, self.send_size)
+        return {ik: np.ascontiguousarray(img, dtype=np.uint8),
+                wk: np.ascontiguousarray(wrist, dtype=np.uint8),
+                sk: proprio_state(obs, np.float64), pk: str(obs["instruction"])}
+
+    def act(self, obs: dict) -> np.ndarray:
+        from websockets.exceptions import ConnectionClosed
+
+        if self._conn is None:
+            self._connect()
+        frame = codec.encode(self.observation(obs))
+        try:
+            self._conn.send(frame)
+            reply = self._conn.recv(timeout=self.timeout)
+        except (ConnectionClosed, OSError, TimeoutError) as e:
+            self._drop()
+            sent = getattr(e, "sent", None)
+            if sent is not None and sent.code == 1009:
+                raise EpisodeError("policy", f"server {self.url} sent a frame over max_frame_bytes="
+                                             f"{self.max_frame}") from None
+            raise EpisodeError("policy", f"lost connection to {self.url} ({type(e).__name__}: "
+                                         f"{e}); the episode will be retried after reconnecting")
+        if isinstance(reply, str):
+            last = reply.strip().splitlines()[-1] if reply.strip() else "(empty)"
+            raise EpisodeError("policy", f"server error from {self.url}: {last[:400]}")
+        return self.actions(reply)
+
+    def actions(self, reply: bytes) -> np.ndarray:
+        try:
+            msg = codec.decode(reply)
+        except codec.DecodeError as e:
+            raise EpisodeError("policy", f"server {self.url} sent garbage: {e}") from None
+        if not isinstance(msg, dict) or "actions" not in msg:
+            got = sorted(map(str, msg)) if isinstance(msg, dict) else type(msg).__name__
+            raise EpisodeError("policy", f"server {self.url} reply has no 'actions' (got {got})")
+        a = msg["actions"]
+        if not isinstance(a, np.ndarray) or a.dtype.kind not in "iuf":
+            raise EpisodeError("policy", f"server {self.url} sent non-numeric actions "
+                                         f"({type(a).__name__})")
+        if a.ndim == 1 and a.shape[0] == 7:
+            a = a[None]
+        if a.ndim != 2 or a.shape[1] != 7 or a.shape[0] < 1:
+            raise EpisodeError("policy", f"server {self.url} sent actions of shape {list(a.shape)}"
+                                         ", expected [H, 7]")
+        self.last_timing = msg.get("server_timing")
+        return np.array(a, dtype=np.float64)
+
+    def metadata(self) -> dict:
+        md = super().metadata()
+        md["config"] = {k: v for k, v in md["config"].items() if k != "api_key"}
+        md["server"] = self.server_metadata
+        return md
+
+    def close(self) -> None:
+        self._drop()

@@ -1,0 +1,155 @@
+"""The remote policy against misbehaving peers: garbage, errors, wrong shapes, lost connections."""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+from bench.errors import BenchError, EpisodeError  # noqa: E402
+from policies import codec, make_policy  # noqa: E402
+from policies.base import EpisodeInfo  # noqa: E402
+from tests.standins.serving import FakeServer, ServeProcess, free_port  # noqa: E402
+
+EP = EpisodeInfo("k", "libero_spatial", 0, "x", 42, 0)
+
+
+def env_obs(size=32):
+    s = math.sqrt(0.5)
+    return {"agentview_image": np.full((size, size, 3), 10, np.uint8),
+            "wrist_image": np.full((size, size, 3), 20, np.uint8),
+            "eef_pos": np.array([0.1, 0.2, 0.3]), "eef_quat": np.array([0, 0, s, s]),
+            "gripper_qpos": np.array([0.04, -0.04]), "joint_pos": np.zeros(7),
+            "instruction": "put the bowl on the plate"}
+
+
+def scripted(replies, seen=None):
+    """A server that sends metadata, then answers the i-th request with replies[i]."""
+
+    def handler(conn):
+        conn.send(codec.encode({"name": "fake"}))
+        for reply in replies:
+            msg = conn.recv()
+            if seen is not None:
+                seen.append(codec.decode(msg))
+            if reply == "close":
+                conn.close()
+                return
+            conn.send(reply)
+
+    return FakeServer(handler)
+
+
+def remote(url, **kw):
+    return make_policy("remote", {"url": url, "retries": 1, "backoff": 0.01, "timeout": 10, **kw})
+
+
+def test_sends_openpi_libero_observation_and_reads_actions():
+    seen = []
+    srv = scripted([codec.encode({"actions": np.ones((8, 7), np.float32)})], seen)
+    try:
+        pol = remote(srv.url)
+        assert pol.server_metadata == {"name": "fake"}
+        pol.reset(EP)
+        a = pol.act(env_obs())
+        assert a.shape == (8, 7) and a.dtype == np.float64
+        obs = seen[0]
+        assert set(obs) == {"observation/image", "observation/wrist_image", "observation/state",
+                            "prompt"}
+        assert obs["observation/image"].shape == (224, 224, 3)  # resized client-side like openpi
+        assert obs["observation/image"].dtype == np.uint8 and obs["observation/image"][0, 0, 0] == 10
+        assert obs["observation/state"].dtype == np.float64
+        np.testing.assert_allclose(obs["observation/state"],
+                                   [0.1, 0.2, 0.3, 0, 0, math.pi / 2, 0.04, -0.04], atol=1e-12)
+        assert obs["prompt"] == "put the bowl on the plate"
+        pol.close()
+    finally:
+        srv.stop()
+
+
+def test_observation_keys_and_size_are_configurable():
+    seen = []
+    srv = scripted([codec.encode({"actions": np.zeros(7)})], seen)
+    try:
+        pol = remote(srv.url, image_key="img", wrist_key="wrist", state_key="s",
+                     prompt_key="task", send_size=0)
+        assert pol.act(env_obs(32)).shape == (1, 7)
+        assert set(seen[0]) == {"img", "wrist", "s", "task"} and seen[0]["img"].shape == (32, 32, 3)
+    finally:
+        srv.stop()
+
+
+@pytest.mark.parametrize("reply, match", [
+    ("Traceback ...\nValueError: model exploded", "server error.*model exploded"),
+    (b"\xc1 not msgpack", "garbage"),
+    (codec.encode({"acts": np.zeros((4, 7))}), "no 'actions'"),
+    (codec.encode({"actions": np.zeros((4, 6))}), r"shape \[4, 6\]"),
+    (codec.encode({"actions": np.zeros((0, 7))}), r"shape \[0, 7\]"),
+    (codec.encode({"actions": "left"}), "non-numeric"),
+    (codec.encode({"actions": np.zeros(8_000)}), "max_frame_bytes"),
+])
+def test_bad_replies_give_clear_errors(reply, match):
+    srv = scripted([reply])
+    try:
+        pol = remote(srv.url, max_frame_bytes=32_000)
+        with pytest.raises(EpisodeError, match=match) as e:
+            pol.act(env_obs())
+        assert e.value.phase == "policy"
+    finally:
+        srv.stop()
+
+
+def test_no_server_is_a_clear_error_after_bounded_retries():
+    with pytest.raises(BenchError, match=r"cannot connect to ws://127.0.0.1:\d+ after 2 tries"):
+        remote(f"ws://127.0.0.1:{free_port()}")
+    with pytest.raises(BenchError, match="--url"):
+        make_policy("remote", {"url": "http://x"})
+
+
+def scripted_on(port, replies):
+    def handler(conn):
+        conn.send(codec.encode({"name": "fake"}))
+        for reply in replies:
+            conn.recv()
+            conn.send(reply)
+
+    return FakeServer(handler, port=port)
+
+
+def test_lost_connection_fails_the_episode_then_reset_reconnects():
+    srv = scripted(["close"])
+    try:
+        pol = remote(srv.url)
+        with pytest.raises(EpisodeError, match="lost connection") as e:
+            pol.act(env_obs())
+        assert e.value.phase == "policy"
+    finally:
+        srv.stop()
+    with pytest.raises(EpisodeError, match="cannot connect"):  # nobody listens: bounded retries
+        pol.reset(EP)
+    # the server is back on the same port: the next episode's reset reconnects
+    srv2 = scripted_on(srv.port, [codec.encode({"actions": np.zeros((5, 7))})])
+    try:
+        pol.reset(EP)
+        assert pol.act(env_obs()).shape == (5, 7)
+    finally:
+        srv2.stop()
+
+
+def test_api_key_rejected_is_a_one_line_error(tmp_path):
+    s = ServeProcess("--policy", "random", "--api-key", "k1", log=tmp_path / "serve.log")
+    try:
+        with pytest.raises(BenchError, match="HTTP 401"):
+            remote(s.url, api_key="k2")
+        pol = remote(s.url, api_key="k1")
+        assert pol.act(env_obs()).shape == (5, 7)
+        assert "api_key" not in pol.metadata()["config"]
+    finally:
+        s.stop()
