@@ -36,7 +36,7 @@ def default_stats(checkpoint: Path) -> Path | None:
 
 
 class FastWAMPolicy(WamPolicy):
-    """Fast-WAM (uncond: no video rollout), the paper's protocol; needs the fastwam package + GPU."""
+    """Fast-WAM (uncond: no video rollout), the paper's protocol; needs fastwam and a GPU."""
 
     name = "fastwam"
     joint = False

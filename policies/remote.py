@@ -123,7 +123,7 @@ class RemotePolicy(Policy):
             except BenchError:
                 raise
             except codec.DecodeError as e:
-                raise BenchError(f"server {self.url} sent a malformed metadata frame: {e}") from None
+                raise BenchError(f"server {self.url} sent malformed metadata: {e}") from None
             except Exception as e:  # refused, reset, timeout: retry
                 last = e
         raise EpisodeError("policy", f"cannot connect to {self.url} after {self.retries + 1} tries "
@@ -146,7 +146,8 @@ class RemotePolicy(Policy):
         ik, wk, sk, pk = self.keys
         img, wrist = obs["agentview_image"], obs["wrist_image"]
         if self.send_size:
-            img, wrist = resize_with_pad(img, self.send_size), resize_with_pad(wrist, self.send_size)
+            img = resize_with_pad(img, self.send_size)
+            wrist = resize_with_pad(wrist, self.send_size)
         return {ik: np.ascontiguousarray(img, dtype=np.uint8),
                 wk: np.ascontiguousarray(wrist, dtype=np.uint8),
                 sk: proprio_state(obs, np.float64), pk: str(obs["instruction"])}

@@ -223,7 +223,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", required=True, help="any registered policy (bench list --policies)")
     p.add_argument("--host", default="127.0.0.1", help="bind address (default loopback only)")
     p.add_argument("--port", type=int, default=8000, help="0 picks a free port")
-    p.add_argument("--api-key", help="require 'Authorization: Api-Key KEY' (default $BENCH_API_KEY)")
+    p.add_argument("--api-key",
+                   help="require 'Authorization: Api-Key KEY' (default $BENCH_API_KEY)")
     p.add_argument("--policy-arg", action="append", default=[], metavar="K=V")
     for flag in ("--checkpoint", "--stats", "--device", "--dtype"):
         p.add_argument(flag, help="passed to the policy")

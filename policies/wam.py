@@ -52,7 +52,7 @@ def _pil():
 
 
 def center_crop_resize(img: np.ndarray, size: int = 224) -> np.ndarray:
-    """uint8 [H, W, 3] -> uint8 [size, size, 3]: bilinear resize by the larger scale, centre crop."""
+    """uint8 [H, W, 3] -> uint8 [size, size, 3]: bilinear resize by the larger scale, crop."""
     a = np.asarray(img)
     if a.ndim != 3 or a.shape[2] != 3 or a.dtype != np.uint8:
         raise ValueError(f"camera image must be uint8 [H, W, 3], got {a.dtype} {list(a.shape)}")
@@ -179,19 +179,31 @@ def gripper_to_env(chunk: np.ndarray, binarize: bool = True) -> np.ndarray:
 
 
 class NoiseSeeds:
-    """The ``seed`` passed to every model call: fixed (upstream) or one stream per episode."""
+    """The ``seed`` passed to every model call: fixed (upstream) or one stream per episode.
+
+    Streams are keyed by episode (``obs["episode_key"]``), because a worker may step several
+    episodes in lockstep with one policy; without a key the latest reset's stream is used.
+    """
+
+    MAX_STREAMS = 64
 
     def __init__(self, mode: str = "fixed_per_call", seed: int = 42):
         self.mode, self.seed = mode, int(seed)
-        self._rng = np.random.default_rng(self.seed)
+        self._streams: dict[str, np.random.Generator] = {}
+        self._latest = np.random.default_rng(self.seed)
 
     def reset(self, episode: EpisodeInfo) -> None:
-        self._rng = np.random.default_rng(np.random.SeedSequence(
+        self._latest = np.random.default_rng(np.random.SeedSequence(
             [self.seed, episode.seed, episode.task_id, episode.init_state,
              zlib.crc32(episode.task_suite.encode())]))
+        self._streams[episode.episode_key] = self._latest
+        while len(self._streams) > self.MAX_STREAMS:
+            self._streams.pop(next(iter(self._streams)))
 
-    def next(self) -> int:
-        return self.seed if self.mode == "fixed_per_call" else int(self._rng.integers(0, 2**31))
+    def next(self, episode_key: str | None = None) -> int:
+        if self.mode == "fixed_per_call":
+            return self.seed
+        return int(self._streams.get(episode_key, self._latest).integers(0, 2**31))
 
 
 # --- configuration ------------------------------------------------------------------------------
@@ -259,7 +271,7 @@ def load_factory(target: str):
 
 # --- the adapter base ---------------------------------------------------------------------------
 class WamPolicy(Policy):
-    """Base of the four WAM adapters: load once in the constructor, preprocess, call, postprocess."""
+    """Base of the four WAM adapters: load once, then preprocess, call, postprocess."""
 
     protocol = "fastwam"
     image_size = 256
@@ -298,8 +310,8 @@ class WamPolicy(Policy):
 
     def check_device(self) -> None:
         if self.cfg.device.startswith("cuda") and not self.torch.cuda.is_available():
-            raise BenchError(f"{self.name}: device {self.cfg.device!r} asked for but no CUDA GPU is "
-                             "visible; run on a GPU machine or pass --device cpu (very slow)")
+            raise BenchError(f"{self.name}: device {self.cfg.device!r} asked for but no CUDA GPU "
+                             "is visible; run on a GPU machine or pass --device cpu (very slow)")
 
     def _require_stats(self, path: str | None, hint: str = "") -> str:
         if not path:
@@ -310,7 +322,7 @@ class WamPolicy(Policy):
 
     @classmethod
     def protocol_overrides(cls, config: dict) -> dict:
-        """Runner knobs given as policy args (``wait_steps``, ``replan_steps``), for ``bench run``."""
+        """Runner knobs given as policy args (``wait_steps``, ``replan_steps``) for bench run."""
         return {k: int(config[k]) for k in ("wait_steps", "replan_steps") if k in config}
 
     def reset(self, episode: EpisodeInfo) -> None:
@@ -323,7 +335,7 @@ class WamPolicy(Policy):
         proprio = self.torch.from_numpy(self.state_norm.normalize(proprio_state(obs))[None])
         with self.torch.no_grad():
             out = self.call_model(prompt_for(obs["instruction"]), image, proprio,
-                                  self.seeds.next())
+                                  self.seeds.next(obs.get("episode_key")))
         return self.postprocess(out)
 
     def postprocess(self, action) -> np.ndarray:

@@ -64,7 +64,8 @@ def test_sends_openpi_libero_observation_and_reads_actions():
         assert set(obs) == {"observation/image", "observation/wrist_image", "observation/state",
                             "prompt"}
         assert obs["observation/image"].shape == (224, 224, 3)  # resized client-side like openpi
-        assert obs["observation/image"].dtype == np.uint8 and obs["observation/image"][0, 0, 0] == 10
+        img = obs["observation/image"]
+        assert img.dtype == np.uint8 and img[0, 0, 0] == 10
         assert obs["observation/state"].dtype == np.float64
         np.testing.assert_allclose(obs["observation/state"],
                                    [0.1, 0.2, 0.3, 0, 0, math.pi / 2, 0.04, -0.04], atol=1e-12)

@@ -175,8 +175,12 @@ def test_noise_seed_modes():
     a = [per.next() for _ in range(3)]
     per.reset(ep)
     assert [per.next() for _ in range(3)] == a and len(set(a)) == 3
-    per.reset(EpisodeInfo("k", "libero_spatial", 0, "x", 42, 4))
+    per.reset(EpisodeInfo("k2", "libero_spatial", 0, "x", 42, 4))
     assert [per.next() for _ in range(3)] != a
+    # two episodes in lockstep on one policy: each keeps its own stream
+    per.reset(ep)
+    per.reset(EpisodeInfo("k2", "libero_spatial", 0, "x", 42, 4))
+    assert [per.next("k") for _ in range(3)] == a
 
 
 # --- adapters without the simulator -------------------------------------------------------------
@@ -241,12 +245,11 @@ def test_adapter_errors_name_the_fix(tmp_path):
         make_policy("fastwam", {})
     with pytest.raises(DependencyNotInstalled, match=r"hustvl/DreamWAM.*dreamwam_joint\.pt"):
         make_policy("dreamwam", {})
-    with pytest.raises(BenchError, match="--device cpu"):  # this machine has no GPU
-        import torch
+    import torch
 
-        if torch.cuda.is_available():
-            pytest.skip("a GPU is visible")
-        make_policy("fastwam", {"model_factory": FACTORY, "stats": str(stats)})
+    if not torch.cuda.is_available():  # default device cuda without a GPU
+        with pytest.raises(BenchError, match="--device cpu"):
+            make_policy("fastwam", {"model_factory": FACTORY, "stats": str(stats)})
     with pytest.raises(BenchError, match="--stats"):
         make_policy("dreamwam_uncond", {"model_factory": FACTORY, "device": "cpu"})
     with pytest.raises(BenchError, match="unknown policy arg.*horizn"):
