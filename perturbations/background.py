@@ -9,10 +9,12 @@ Kinds:
   the same way.
 
 Surfaces are found by LIBERO's geom names: ``table_visual`` (+ its legs, for tints), ``wall_*_visual``
-and ``floor``; a scene without one (libero_object has no table) skips it. Level L without ``kind``:
-1 tint table, 2 tint all, 3 texture table, 4 texture table + walls, 5 procedural everywhere. With a
-``kind``, L sets the surfaces (table; table + walls from 3; all at 5) and the tint strength.
-Explicit: ``surfaces`` (e.g. ``table+floor``), ``texture`` (a pool file stem), ``tint`` ("r/g/b").
+and ``floor``; a scene without one (libero_object has no table) skips it. Level L (default kind
+``texture``): the new look is blended in with alpha = 0.2 L (level 5 is a full swap) on the table
+(levels 1-2), table and walls (3-4), table, walls and floor (5). Each surface's texture, colour
+or pattern is drawn the same way at every level, so for one seed the levels differ only in
+alpha and surfaces and the effect grows with the level. Explicit: ``kind``, ``alpha`` (0-1),
+``surfaces`` (e.g. ``table+floor``), ``texture`` (a pool file stem), ``tint`` ("r/g/b").
 Texture edits are restored (pixels and GPU copy) by the env before the next reset. LIBERO-Plus's
 own 322 table textures and wall styles need its assets and are not used here.
 """
@@ -25,15 +27,14 @@ from pathlib import Path
 
 import numpy as np
 
-from perturbations._util import fail, get_choice, get_level, name_of, number_list
+from perturbations._util import fail, get_choice, get_float, get_level, name_of, number_list
 from perturbations.base import Perturbation
 
 KINDS = ("tint", "texture", "procedural")
 SURFACES = ("table", "wall", "floor")
 PATTERNS = ("checks", "stripes", "blotches")
-BY_LEVEL = {1: ("tint", ("table",), 0.35), 2: ("tint", SURFACES, 0.5),
-            3: ("texture", ("table",), 0.0), 4: ("texture", ("table", "wall"), 0.0),
-            5: ("procedural", SURFACES, 0.0)}
+# surfaces changed, by level; the blend alpha is 0.2 * level
+BY_LEVEL = {1: ("table",), 2: ("table",), 3: ("table", "wall"), 4: ("table", "wall"), 5: SURFACES}
 
 
 @functools.lru_cache(maxsize=1)
@@ -107,12 +108,14 @@ class BackgroundPerturbation(Perturbation):
     name = "background"
     dimension = "background"
     visual_only = True
-    params_schema = {"level": int, "kind": str, "surfaces": str, "texture": str, "tint": str}
+    params_schema = {"level": int, "kind": str, "surfaces": str, "texture": str, "tint": str,
+                     "alpha": float}
 
     def __init__(self, **params):
         super().__init__(**params)
         self._kind = get_choice(self, params, "kind", KINDS)
         self._level = get_level(self, params, default=3)
+        self._alpha = get_float(self, params, "alpha", 0.0, 1.0)
         self._surfaces = None
         if "surfaces" in params:
             s = str(params["surfaces"]).replace("/", "+").split("+")
@@ -137,48 +140,54 @@ class BackgroundPerturbation(Perturbation):
                 fail(self, f"tint components must be in [0, 1], got {params['tint']!r}")
 
     def sample(self, rng: np.random.Generator) -> dict:
-        kind, surfaces, strength = BY_LEVEL[self._level]
-        if self._kind is not None:
-            kind = self._kind
-            surfaces = SURFACES if self._level == 5 else (
-                ("table", "wall") if self._level >= 3 else ("table",))
-            strength = 0.12 * self._level
-        surfaces = self._surfaces or surfaces
-        out: dict = {"level": self._level, "kind": kind, "surfaces": list(surfaces)}
+        kind = self._kind or "texture"
+        alpha = self._alpha if self._alpha is not None else 0.2 * self._level
+        surfaces = self._surfaces or BY_LEVEL[self._level]
+        # One draw per surface in a fixed order whatever the level, so for one seed the levels
+        # differ only in alpha and surfaces: the effect grows with the level.
         per: dict = {}
-        for s in surfaces:
+        pool = texture_pool()
+        for s in SURFACES:
+            hue = rng.uniform()
+            tex = pool[int(rng.integers(len(pool)))]
+            pattern = {"pattern": PATTERNS[int(rng.integers(len(PATTERNS)))],
+                       "cells": int(rng.integers(4, 17)), "seed": int(rng.integers(2**31)),
+                       "colors": [[round(float(x), 3) for x in rng.uniform(0, 1, 3)]
+                                  for _ in range(2)]}
+            if s not in surfaces:
+                continue
             if kind == "tint":
-                if self._tint is not None:
-                    rgb = self._tint
-                else:
-                    rgb = colorsys.hsv_to_rgb(rng.uniform(), strength, 1.0 - 0.4 * strength)
+                rgb = self._tint or colorsys.hsv_to_rgb(hue, 0.8, 0.6)
                 per[s] = [round(float(x), 3) for x in rgb]
             elif kind == "texture":
-                pool = texture_pool()
-                per[s] = self._texture or pool[int(rng.integers(len(pool)))]
+                per[s] = self._texture or tex
             else:
-                per[s] = {"pattern": PATTERNS[int(rng.integers(len(PATTERNS)))],
-                          "cells": int(rng.integers(4, 17)), "seed": int(rng.integers(2**31)),
-                          "colors": [[round(float(x), 3) for x in rng.uniform(0, 1, 3)]
-                                     for _ in range(2)]}
-        out["per_surface"] = per
-        return out
+                per[s] = pattern
+        return {"level": self._level, "kind": kind, "alpha": round(alpha, 4),
+                "surfaces": list(surfaces), "per_surface": per}
 
     def after_reset(self, env, r: dict) -> None:
         m = env.model
         geoms = surface_geoms(m)
+        a = float(r["alpha"])
         for s, spec in r["per_surface"].items():
             gs = geoms.get(s, [])
             if r["kind"] == "tint":
-                self._tint_geoms(m, gs, np.array(spec))
+                self._tint_geoms(m, gs, 1.0 - a + a * np.array(spec))
                 continue
             # texture pixels: only the main surface (table top, not its legs)
             mats = {int(m.geom_matid[g]) for g in gs
                     if m.geom_matid[g] >= 0 and "leg" not in name_of(m, "geom", g)}
             for tex in sorted({int(m.mat_texid[k, 1]) for k in mats} - {-1}):
-                h, w = int(m.tex_height[tex]), int(m.tex_width[tex])
+                h, w, c = int(m.tex_height[tex]), int(m.tex_width[tex]), int(m.tex_nchannel[tex])
+                if c != 3:
+                    continue
                 img = (_load_texture(spec, h, w) if r["kind"] == "texture"
                        else procedural(spec, h, w))
+                if a < 1.0:
+                    adr = int(m.tex_adr[tex])
+                    orig = m.tex_data[adr:adr + h * w * 3].reshape(h, w, 3)
+                    img = (orig * (1.0 - a) + img * a + 0.5).astype(np.uint8)
                 env.edit_texture(tex, img)
 
     @staticmethod
