@@ -75,9 +75,8 @@ class DreamWAMPolicy(WamPolicy):
         if not ckpt.is_file():
             raise BenchError(f"{self.name}: checkpoint not found: {ckpt}; pass --checkpoint PATH "
                              f"({WEIGHTS})")
-        self.stats_path = self._require_stats(
-            str(self._find(self.cfg.stats or "configs/libero_stats.json", root)),
-            " (DreamWAM's configs/libero_stats.json)")
+        self.use_stats(str(self._find(self.cfg.stats or "configs/libero_stats.json", root)),
+                        " (DreamWAM's configs/libero_stats.json)")
         config = load_release_config(self.cfg.upstream_config or f"configs/{self.release}.yaml")
         pre = config.preprocessing
         for key in ("wan_vae_checkpoint", "wan_text_checkpoint"):

@@ -58,8 +58,8 @@ class FastWAMPolicy(WamPolicy):
             raise BenchError(f"{self.name}: checkpoint not found: {ckpt}; pass --checkpoint PATH "
                              f"({WEIGHTS})")
         stats = self.cfg.stats or default_stats(ckpt)
-        self.stats_path = self._require_stats(
-            str(stats) if stats else None, f" (the checkpoint's dataset_stats.json; {WEIGHTS})")
+        self.use_stats(str(stats) if stats else None,
+                        f" (the checkpoint's dataset_stats.json; {WEIGHTS})")
         self.check_device()
         return self._build(Path(fastwam.__file__).resolve().parents[2] / "configs", ckpt)
 

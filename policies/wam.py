@@ -292,16 +292,15 @@ class WamPolicy(Policy):
             dt = "bfloat16" if self.cfg.device.startswith("cuda") else "float32"
         self.dtype = getattr(torch, dt)
         if self.cfg.model_factory:
-            self.stats_path = self._require_stats(self.cfg.stats)
+            self.use_stats(self.cfg.stats)
             self.check_device()
             self.model = load_factory(self.cfg.model_factory)(self.name, self.cfg)
-        else:  # checks package, checkpoint, stats (sets stats_path), then the device; builds
+        else:  # checks package, checkpoint, stats, then the device, before building anything
             self.model = self.load_upstream()
-        self.state_norm, self.action_norm, self.stats_format = load_stats(self.stats_path)
         self.seeds = NoiseSeeds(self.cfg.seed_mode, self.cfg.seed)
         self.last_chunk: np.ndarray | None = None
 
-    # Subclasses: check package/files, set self.stats_path, check_device(), build; call the model.
+    # Subclasses: check package and checkpoint, use_stats(), check_device(), build; call it.
     def load_upstream(self):
         raise NotImplementedError
 
@@ -313,12 +312,13 @@ class WamPolicy(Policy):
             raise BenchError(f"{self.name}: device {self.cfg.device!r} asked for but no CUDA GPU "
                              "is visible; run on a GPU machine or pass --device cpu (very slow)")
 
-    def _require_stats(self, path: str | None, hint: str = "") -> str:
+    def use_stats(self, path: str | None, hint: str = "") -> None:
         if not path:
             raise BenchError(f"{self.name}: no stats file; pass --stats PATH{hint}")
         if not Path(path).is_file():
             raise BenchError(f"{self.name}: stats file not found: {path} (pass --stats PATH{hint})")
-        return str(path)
+        self.stats_path = str(path)
+        self.state_norm, self.action_norm, self.stats_format = load_stats(self.stats_path)
 
     @classmethod
     def protocol_overrides(cls, config: dict) -> dict:

@@ -1,0 +1,3 @@
+"""Stand-in for hustvl/DreamWAM's ``dreamwam`` package (tests only)."""
+
+CALLS: list = []
