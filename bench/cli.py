@@ -94,6 +94,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--retry-errors", action="store_true", help="rerun keys whose row is an error")
     r.add_argument("--video", action="store_true", help="one mp4 per episode")
     r.add_argument("--hard-reset", action="store_true", help="robosuite hard reset (slow)")
+    r.add_argument("--shard", metavar="I/N", help="run shard I (0-based) of N of the same plan, "
+                   "side by side with the other shards in one run dir")
     r.add_argument("--executor", choices=["local", "ray"], default="local")
     r.add_argument("--ray-address", help="ray://HOST:10001 or HOST:6379 of a running cluster")
     r.add_argument("--ray-policy-actors", type=int, default=0,
@@ -165,7 +167,15 @@ def cmd_run(a) -> int:
         perturb=tuple(parse_perturb(p) for p in a.perturb), extra=liberoplus_extra(a))
     out = a.out or (f"results/{a.policy}_{cfg.suite}_"
                     f"{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}")
-    opts = ExecOptions(out=out, workers=a.workers, retries=a.retries,
+    shard = None
+    if a.shard:
+        try:
+            i, n = (int(x) for x in a.shard.split("/"))
+            assert 0 <= i < n
+        except (ValueError, AssertionError):
+            raise BenchError(f"--shard must be I/N with 0 <= I < N, got {a.shard!r}") from None
+        shard = (i, n)
+    opts = ExecOptions(out=out, shard=shard, workers=a.workers, retries=a.retries,
                        episode_timeout=a.episode_timeout, video=a.video,
                        retry_errors=a.retry_errors, hard_reset=a.hard_reset, command=tuple(sys.argv),
                        quiet=a.quiet, executor=a.executor, ray_address=a.ray_address,

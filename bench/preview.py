@@ -123,8 +123,10 @@ def render_sheet(suite: str, task: int, rows=None, cell: int = 128, seed: int = 
                 if p is None:
                     cells.append(np.full_like(cells[0], 255))
                     continue
+                # one generator per row, not per level: the levels of a row share their draws
+                # (directions, textures, signs), so the sheet shows the magnitude growing
                 rng = np.random.default_rng(np.random.SeedSequence(
-                    [seed, zlib.crc32(name.encode()), lv]))
+                    [seed, zlib.crc32(name.encode())]))
                 realised = p.sample(rng)
                 img, instr = shot([(p, realised)])
                 cells.append(_cell(img, caption(name, realised, instr), cell, lines))

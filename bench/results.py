@@ -28,7 +28,7 @@ COLUMNS = [
     "dimension", "variant", "level", "fidelity", "init_state", "seed", "success", "status",
     "error", "steps", "wall_s", "policy_s", "attempt",
     # beyond the required set
-    "scene_key", "difficulty", "flags", "protocol", "max_steps", "worker", "finished_at",
+    "scene_key", "difficulty", "flags", "protocol", "max_steps", "worker", "finished_at", "rss_mb",
 ]
 CSV_NAME = "episodes.csv"
 MANIFEST = "manifest.json"
@@ -123,11 +123,11 @@ class RunDir:
     def __init__(self, path: str | Path, shard: str = ""):
         self.path = Path(path)
         self.shard = shard
-        suffix = f".{shard}" if shard else ""
+        suffix = f".{shard}" if shard else ""  # e.g. episodes.shard0of2.csv
         self.csv_path = self.path / f"episodes{suffix}.csv"
         self.errors_path = self.path / f"attempts{suffix}.csv"
         self._lock_path = self.path / f".lock{suffix}"
-        self._lock_fd = None
+        self._lock_fds: list[int] = []
 
     def open(self, config: dict, manifest_extra: dict) -> dict[str, dict]:
         """Lock, check or write the manifest, repair a torn line; return existing rows by key."""
@@ -168,7 +168,7 @@ class RunDir:
                              "dir of this harness: choose another --out")
         else:
             manifest = {"config": config, "created": _now(), **manifest_extra}
-            tmp = mpath.with_suffix(".tmp")
+            tmp = mpath.with_suffix(f".tmp{os.getpid()}")
             tmp.write_text(json.dumps(manifest, indent=2, sort_keys=True, default=str))
             os.replace(tmp, mpath)
         repair_torn(self.csv_path, log=lambda m: print(m, file=sys.stderr))
@@ -185,17 +185,26 @@ class RunDir:
         return latest_by_key(rows)
 
     def _lock(self) -> None:
-        fd = os.open(self._lock_path, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = os.read(fd, 64).decode(errors="replace").strip() or "?"
-            os.close(fd)
-            raise BenchError(f"{self.path} is in use by another run (pid {holder}); wait for it, "
-                             "or give this run its own --out (or a --shard of the same plan)") from None
-        os.ftruncate(fd, 0)
-        os.write(fd, str(os.getpid()).encode())
-        self._lock_fd = fd
+        """A whole run holds .lock exclusively; shards hold it shared plus their own exclusively."""
+        self._lock_fds = []
+        locks = [(self.path / ".lock", fcntl.LOCK_SH if self.shard else fcntl.LOCK_EX)]
+        if self.shard:
+            locks.append((self._lock_path, fcntl.LOCK_EX))
+        for path, mode in locks:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, mode | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = os.read(fd, 64).decode(errors="replace").strip() or "?"
+                os.close(fd)
+                self.close()
+                raise BenchError(
+                    f"{self.path} is in use by another run (pid {holder}); wait for it, or give "
+                    "this run its own --out (or run --shard I/N shards of the same plan)") from None
+            if mode == fcntl.LOCK_EX:
+                os.ftruncate(fd, 0)
+                os.write(fd, str(os.getpid()).encode())
+            self._lock_fds.append(fd)
 
     @staticmethod
     def _write(f, text: str) -> None:
@@ -214,9 +223,9 @@ class RunDir:
         for f in (getattr(self, "_csv", None), getattr(self, "_att", None)):
             if f:
                 f.close()
-        if self._lock_fd is not None:
-            os.close(self._lock_fd)
-            self._lock_fd = None
+        for fd in getattr(self, "_lock_fds", []):
+            os.close(fd)
+        self._lock_fds = []
 
 
 def _now() -> str:

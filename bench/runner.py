@@ -42,6 +42,7 @@ class ExecOptions:
     ray_address: str | None = None
     ray_policy_actors: int = 0
     envs_per_worker: int = 1
+    shard: tuple[int, int] | None = None  # (index, count): this run does plan[i::n]
 
 
 @dataclasses.dataclass
@@ -103,7 +104,7 @@ def run(cfg: RunConfig, opts: ExecOptions) -> Summary:
     from policies import policy_class
 
     pcls = policy_class(cfg.policy)
-    rd = RunDir(opts.out)
+    rd = RunDir(opts.out, shard=f"shard{opts.shard[0]}of{opts.shard[1]}" if opts.shard else "")
     manifest = {"command": list(opts.command), "versions": versions(),
                 "protocol": {"name": cfg.protocol, **_protocol_table(cfg, specs)},
                 "seeds": list(cfg.seeds), "n_planned": len(specs),
@@ -117,9 +118,10 @@ def run(cfg: RunConfig, opts: ExecOptions) -> Summary:
     manifest["fingerprint"] = fingerprint()
     done = rd.open(cfg.as_dict(), manifest)
     try:
-        todo = [s for s in specs if s.episode_key not in done
+        mine = specs[opts.shard[0]::opts.shard[1]] if opts.shard else specs
+        todo = [s for s in mine if s.episode_key not in done
                 or (opts.retry_errors and done[s.episode_key]["status"] != "ok")]
-        summary = Summary(planned=len(specs), skipped=len(specs) - len(todo))
+        summary = Summary(planned=len(mine), skipped=len(mine) - len(todo))
         if not todo:
             return summary
         backend = os.environ.get("MUJOCO_GL", "")

@@ -26,6 +26,15 @@ def spec_rng(spec: EpisodeSpec, name: str) -> np.random.Generator:
         [int(spec.scene_key, 16) % 2**63, zlib.crc32(name.encode())]))
 
 
+def rss_mb() -> float:
+    """This process's resident memory now (MB), recorded per row to watch long sweeps."""
+    try:
+        with open("/proc/self/statm") as f:
+            return round(int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20, 1)
+    except (OSError, ValueError):
+        return 0.0
+
+
 def base_row(spec: EpisodeSpec) -> dict:
     return {
         "episode_key": spec.episode_key, "scene_key": spec.scene_key, "policy": spec.policy,
@@ -151,6 +160,7 @@ class Worker:
     def finish(st: dict) -> None:
         st["row"]["finished_at"] = datetime.datetime.now(datetime.timezone.utc).isoformat(
             timespec="seconds")
+        st["row"]["rss_mb"] = rss_mb()
         st["done"] = True
 
     def run(self, spec: EpisodeSpec, attempt: int = 1) -> dict:

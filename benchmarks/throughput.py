@@ -1,0 +1,172 @@
+"""Throughput: the standard LIBERO evaluation loop vs this harness, side by side.
+
+    python benchmarks/throughput.py [--scenarios clean_openpi,clean_fastwam,plus,workers,memory]
+
+The standard loop is what openpi / OpenVLA-OFT / LIBERO-Plus evaluations do: a new env per task
+(per variant for LIBERO-Plus), robosuite's hard reset per episode, both cameras rendered at
+256x256 on every step. The harness runs the same episode specs through `bench.runner.run`:
+scene reuse, soft reset, render on demand. Same policy, episodes and step budget; the policy
+reads both camera images at every query, so neither side can skip rendering. Each side runs in
+its own process (peak RSS = that process); outcomes (success, steps) are compared per episode.
+Figures are printed, never asserted: this is a benchmark, not a test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def specs_for(scn: dict):
+    from bench.plan import RunConfig, plan
+
+    cfg = RunConfig(**scn["config"])
+    return cfg, plan(cfg)
+
+
+def standard(scn: dict) -> dict:
+    """The standard loop: env per task/variant, hard reset per episode, render every step."""
+    from bench.env import LiberoEnv
+    from bench.episode import run_episode
+    from bench.render import setup_gl
+    from bench.worker import Worker
+
+    setup_gl()
+    cfg, specs = specs_for(scn)
+    helper = Worker(cfg.policy, cfg.policy_config, cfg.protocol)  # init states, transforms
+    policy = helper.policy
+    out, env, env_key = {}, None, None
+    t0 = time.perf_counter()
+    for spec in specs:
+        key = spec.scene if scn["env_per"] == "task" else spec.episode_key
+        if key != env_key:
+            if env is not None:
+                env.close()
+            env = LiberoEnv(spec.scene, image_size=spec.image_size, hard_reset=True,
+                            render_every_step=True)
+            env_key = key
+        r = run_episode(env, policy, spec, helper.init_state(spec), helper.perturbations(spec))
+        out[spec.episode_key] = (r["success"], r["steps"])
+    wall = time.perf_counter() - t0
+    return {"wall_s": wall, "outcomes": out, "peak_rss_mb": _peak_self()}
+
+
+def harness(scn: dict) -> dict:
+    from bench.results import read_rows
+    from bench.runner import ExecOptions, run
+
+    cfg, specs = specs_for(scn)
+    with tempfile.TemporaryDirectory() as d:
+        t0 = time.perf_counter()
+        run(cfg, ExecOptions(out=d, workers=scn.get("workers", 1), quiet=True,
+                             envs_per_worker=scn.get("envs_per_worker", 1)))
+        wall = time.perf_counter() - t0
+        rows = read_rows(Path(d) / "episodes.csv")
+    bad = [r for r in rows if r["status"] != "ok"]
+    if bad:
+        raise SystemExit(f"harness errors: {bad[0]['error']}")
+    rss = [float(r["rss_mb"]) for r in rows]
+    return {"wall_s": wall, "outcomes": {r["episode_key"]: (int(r["success"]), int(r["steps"]))
+                                         for r in rows},
+            "peak_rss_mb": _peak_children(), "rss_first": rss[min(9, len(rss) - 1)],
+            "rss_last": rss[-1], "episodes": len(rows)}
+
+
+def _peak_self() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def _peak_children() -> float:
+    return resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+
+
+def scenarios(policy: str, steps: int, episodes: int) -> dict:
+    base = {"policy": policy, "suite": "libero_spatial", "tasks": (0, 1),
+            "episodes_per_task": episodes, "max_steps": steps, "image_size": 256}
+    plus_extra = {"task_suites": "libero_spatial", "dimensions": "camera,robot,language,noise,layout",
+                  "sample": 10}
+    return {
+        "clean_openpi": {"config": {**base, "protocol": "openpi"}, "env_per": "task"},
+        "clean_fastwam": {"config": {**base, "protocol": "fastwam"}, "env_per": "task"},
+        "plus": {"config": {"policy": policy, "suite": "libero_plus", "max_steps": steps,
+                            "image_size": 256, "extra": plus_extra}, "env_per": "variant"},
+        "workers": {"config": {**base, "tasks": (0, 1, 2, 3), "episodes_per_task": 2,
+                               "image_size": 128}},
+        "memory": {"config": {**base, "tasks": (0,), "episodes_per_task": 50,
+                              "seeds": (42, 43, 44, 45), "max_steps": 5, "wait_steps": 1,
+                              "image_size": 64}},
+    }
+
+
+def child(mode: str, scn: dict) -> dict:
+    cmd = [sys.executable, __file__, "--child", mode, "--spec", json.dumps(scn)]
+    p = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+    if p.returncode != 0:
+        raise SystemExit(f"{mode} failed:\n{p.stderr[-3000:]}")
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--scenarios", default="clean_openpi,clean_fastwam,plus,workers,memory")
+    ap.add_argument("--policy", default="random", help="must read both images at each query")
+    ap.add_argument("--max-steps", type=int, default=60)
+    ap.add_argument("--episodes", type=int, default=3, help="per task")
+    ap.add_argument("--child")
+    ap.add_argument("--spec")
+    a = ap.parse_args()
+    if a.child:
+        scn = json.loads(a.spec)
+        for k in ("tasks", "seeds"):
+            if k in scn["config"]:
+                scn["config"][k] = tuple(scn["config"][k])
+        res = standard(scn) if a.child == "standard" else harness(scn)
+        res["outcomes"] = {k: list(v) for k, v in res["outcomes"].items()}
+        print(json.dumps(res))
+        return
+    table = []
+    all_scn = scenarios(a.policy, a.max_steps, a.episodes)
+    for name in a.scenarios.split(","):
+        scn = all_scn[name]
+        if name == "workers":
+            one = child("harness", {**scn, "workers": 1})
+            two = child("harness", {**scn, "workers": 2})
+            n = len(one["outcomes"])
+            table.append((name, f"--workers 1: {3600 * n / one['wall_s']:.0f} ep/h",
+                          f"--workers 2: {3600 * n / two['wall_s']:.0f} ep/h",
+                          one["wall_s"] / two["wall_s"], one["outcomes"] == two["outcomes"],
+                          f"{one['peak_rss_mb']:.0f} / {two['peak_rss_mb']:.0f}"))
+        elif name == "memory":
+            h = child("harness", scn)
+            table.append((name, f"{h['episodes']} episodes", f"RSS after ep 10: "
+                          f"{h['rss_first']:.0f} MB, after ep {h['episodes']}: {h['rss_last']:.0f} MB",
+                          h["rss_last"] - h["rss_first"], True, f"{h['peak_rss_mb']:.0f}"))
+        else:
+            s = child("standard", scn)
+            h = child("harness", scn)
+            n = len(s["outcomes"])
+            table.append((name, f"standard: {3600 * n / s['wall_s']:.0f} ep/h",
+                          f"harness: {3600 * n / h['wall_s']:.0f} ep/h", s["wall_s"] / h["wall_s"],
+                          s["outcomes"] == h["outcomes"],
+                          f"{s['peak_rss_mb']:.0f} / {h['peak_rss_mb']:.0f}"))
+        print(f"{name}: {table[-1]}", file=sys.stderr, flush=True)
+    print(f"\npolicy={a.policy} max_steps={a.max_steps} episodes/task={a.episodes} "
+          f"cpus={os.cpu_count()} renderer={os.environ.get('MUJOCO_GL', 'auto')}")
+    print("| scenario | baseline | harness | ratio (or MB growth) | identical outcomes | peak RSS MB |")
+    print("|---|---|---|---|---|---|")
+    for row in table:
+        print(f"| {row[0]} | {row[1]} | {row[2]} | {row[3]:.2f} | {row[4]} | {row[5]} |")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,77 @@
+"""Fault-injection policies (tests only): each misbehaves in one named way.
+
+They are loaded by `bench run --policy tests.faulty:Name`, i.e. through the same plugin path a
+researcher's own policy takes.
+"""
+
+import os
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+
+from policies.builtin import RandomPolicy
+
+
+class RaisingPolicy(RandomPolicy):
+    name = "raising"
+
+    def act(self, obs):
+        raise RuntimeError("injected policy failure")
+
+
+class NaNPolicy(RandomPolicy):
+    name = "nan"
+
+    def act(self, obs):
+        a = super().act(obs)
+        a[0, 0] = np.nan
+        return a
+
+
+class WrongShapePolicy(RandomPolicy):
+    name = "wrong_shape"
+
+    def act(self, obs):
+        return np.zeros((4, 6))
+
+
+class _OncePer(RandomPolicy):
+    """Misbehaves on the first attempt of init state ``bad_init`` only (a marker file says so)."""
+
+    def __init__(self, marker_dir: str, bad_init: int = 0, **config):
+        super().__init__(**config)
+        self.marker_dir, self.bad_init = Path(marker_dir), int(bad_init)
+        self.config.update(marker_dir=marker_dir, bad_init=bad_init)
+
+    def reset(self, episode):
+        super().reset(episode)
+        self._episode = episode
+
+    def first_time(self) -> bool:
+        if self._episode.init_state != self.bad_init:
+            return False
+        marker = self.marker_dir / f"{self.name}-{self._episode.episode_key}"
+        if marker.exists():
+            return False
+        marker.write_text("1")
+        return True
+
+
+class CrashOncePolicy(_OncePer):
+    name = "crash_once"
+
+    def act(self, obs):
+        if self.first_time():
+            os.kill(os.getpid(), signal.SIGKILL)  # the worker dies mid-episode
+        return super().act(obs)
+
+
+class HangOncePolicy(_OncePer):
+    name = "hang_once"
+
+    def act(self, obs):
+        if self.first_time():
+            time.sleep(3600)  # past any watchdog
+        return super().act(obs)

@@ -1,0 +1,125 @@
+"""Fault injection with real processes: every planned key ends up exactly once, with the right
+status and reason; infra failures never count as successes or failures."""
+
+import csv
+import os
+import signal
+import subprocess
+
+import numpy as np
+import pytest
+
+from tests.helpers import FAST, ROOT, bench_cmd, rows, run_bench, wait_for_rows
+
+pytestmark = pytest.mark.sim
+
+
+def attempts(run_dir):
+    p = run_dir / "attempts.csv"
+    with open(p, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def base(out, policy, n=2, *extra):
+    return ["run", "--policy", policy, "--suite", "libero_spatial", "--tasks", "0",
+            "--episodes-per-task", str(n), "--out", str(out), *FAST, *extra]
+
+
+@pytest.mark.parametrize("policy, reason", [
+    ("tests.faulty:RaisingPolicy", "policy: RuntimeError: injected policy failure"),
+    ("tests.faulty:NaNPolicy", "policy: action chunk contains NaN or inf"),
+    ("tests.faulty:WrongShapePolicy", "policy: action chunk must have shape [k, 7], got [4, 6]"),
+])
+def test_policy_faults_are_errors_retried_then_final(tmp_path, policy, reason):
+    out = tmp_path / "r"
+    p = run_bench(*base(out, policy, 2, "--retries", "1"))
+    assert p.returncode == 1 and "2 errored for good" in p.stderr
+    rs = rows(out)
+    assert len(rs) == 2 and len({r["episode_key"] for r in rs}) == 2
+    assert all(r["status"] == "error" and r["error"] == reason and r["success"] == ""
+               and r["attempt"] == "2" for r in rs)
+    assert len(attempts(out)) == 2  # the first attempts, kept for the record
+    rep = run_bench("report", str(out), check=True).stdout
+    assert "policy | 2 |" in rep  # errors by reason, excluded from rates
+
+
+def test_worker_killed_mid_episode_is_replaced_and_retried(tmp_path):
+    out = tmp_path / "r"
+    p = run_bench(*base(out, "tests.faulty:CrashOncePolicy", 3, "--policy-arg",
+                        f"marker_dir={tmp_path}"))
+    assert p.returncode == 0, p.stderr
+    rs = rows(out)
+    assert sorted(int(r["init_state"]) for r in rs) == [0, 1, 2]
+    assert all(r["status"] == "ok" for r in rs)
+    crashed = [r for r in rs if r["init_state"] == "0"][0]
+    assert crashed["attempt"] == "2"
+    att = attempts(out)
+    assert len(att) == 1 and att[0]["error"].startswith("worker: process died (exit code -9)")
+
+
+def test_hung_policy_hits_the_watchdog(tmp_path):
+    out = tmp_path / "r"
+    p = run_bench(*base(out, "tests.faulty:HangOncePolicy", 2, "--policy-arg",
+                        f"marker_dir={tmp_path}", "--episode-timeout", "20"))
+    assert p.returncode == 0, p.stderr
+    rs = rows(out)
+    assert len(rs) == 2 and all(r["status"] == "ok" for r in rs)
+    att = attempts(out)
+    assert len(att) == 1 and att[0]["error"].startswith("timeout: episode exceeded 20 s")
+
+
+def test_truncated_csv_is_repaired_and_completed(tmp_path):
+    out = tmp_path / "r"
+    args = base(out, "random", 3)
+    run_bench(*args, check=True)
+    p = out / "episodes.csv"
+    data = p.read_bytes()
+    p.write_bytes(data[: len(data) - 20])  # the last row torn mid-write
+    res = run_bench(*args, check=True)
+    assert "torn line" in res.stderr
+    rs = rows(out)
+    assert len(rs) == 3 and len({r["episode_key"] for r in rs}) == 3
+    assert (out / "episodes.csv.torn").exists()
+
+
+def test_second_run_on_same_dir_refuses_but_shards_share_it(tmp_path):
+    out = tmp_path / "r"
+    args = base(out, "random", 4)
+    args[args.index("--max-steps") + 1] = "60"
+    first = subprocess.Popen(bench_cmd(*args), cwd=ROOT, stderr=subprocess.PIPE,
+                             stdout=subprocess.DEVNULL, start_new_session=True, text=True)
+    try:
+        wait_for_rows(out, 0)
+        p = run_bench(*args)
+        assert p.returncode == 2 and "in use by another run" in p.stderr
+    finally:
+        os.killpg(first.pid, signal.SIGKILL)
+        first.wait()
+    # Shards of one plan write side by side and together hold every key once.
+    sh = tmp_path / "sharded"
+    procs = [subprocess.Popen(bench_cmd(*base(sh, "random", 3, "--shard", f"{i}/2")), cwd=ROOT,
+                              stderr=subprocess.PIPE, text=True) for i in (0, 1)]
+    for pr in procs:
+        assert pr.wait(timeout=600) == 0, pr.stderr.read()
+    keys = []
+    for f in sorted(sh.glob("episodes*.csv")):
+        with open(f, newline="") as fh:
+            keys += [r["episode_key"] for r in csv.DictReader(fh)]
+    assert len(keys) == 3 and len(set(keys)) == 3
+    rep = run_bench("report", str(sh), "--format", "json", check=True).stdout
+    assert '"episodes": 3' in rep
+
+
+def test_sim_instability_is_an_infra_error(libero_env, spatial_task0):
+    from bench.errors import EpisodeError
+    from bench.suites import load_init_states
+
+    libero_env.reset(seed=0, options={"init_state": load_init_states(
+        spatial_task0.init_states_file)[0]})
+    libero_env.data.qvel[:] = np.nan
+    with pytest.raises(EpisodeError) as e:
+        libero_env.step([0, 0, 0, 0, 0, 0, -1])
+    assert e.value.phase == "sim_unstable"
+    libero_env.reset(seed=0, options={"init_state": load_init_states(
+        spatial_task0.init_states_file)[0]})
+    libero_env.step([0, 0, 0, 0, 0, 0, -1])  # the next episode is clean again
