@@ -110,6 +110,12 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--compare", nargs=2, metavar=("A", "B"))
     rep.add_argument("--reference", choices=["paper"])
 
+    from bench.preview import register_cli as preview_cli
+    from policies.serve import register_cli as serve_cli
+
+    serve_cli(sub, COMMANDS)
+    preview_cli(sub, COMMANDS)
+
     ls = sub.add_parser("list", help="list policies, suites, perturbations or a plan")
     ls.add_argument("--policies", action="store_true")
     ls.add_argument("--perturbations", action="store_true")
@@ -158,11 +164,15 @@ def cmd_run(a) -> int:
     for flag in ("checkpoint", "stats", "device", "dtype", "url"):
         if getattr(a, flag):
             pconf[flag] = getattr(a, flag)
+    # A policy may map its own knobs (e.g. wait_steps=...) onto the protocol; flags win.
+    ov = getattr(pcls, "protocol_overrides", lambda c: {})(pconf)
     cfg = RunConfig(
         policy=a.policy, suite=canonical_suite(a.suite), seeds=seeds, policy_config=pconf,
         tasks=int_list(a.tasks, "--tasks") if a.tasks else None,
         episodes_per_task=a.episodes_per_task, protocol=a.protocol or pcls.protocol,
-        max_steps=a.max_steps, wait_steps=a.wait_steps, replan_steps=a.replan_steps,
+        max_steps=a.max_steps,
+        wait_steps=a.wait_steps if a.wait_steps is not None else ov.get("wait_steps"),
+        replan_steps=a.replan_steps if a.replan_steps is not None else ov.get("replan_steps"),
         image_size=a.image_size or pcls.image_size,
         perturb=tuple(parse_perturb(p) for p in a.perturb), extra=liberoplus_extra(a))
     out = a.out or (f"results/{a.policy}_{cfg.suite}_"
@@ -217,9 +227,7 @@ COMMANDS = {"run": cmd_run, "report": cmd_report, "list": cmd_list}
 
 
 def main(argv=None) -> int:
-    ap = build_parser()
-    _extend(ap)
-    a = ap.parse_args(argv)
+    a = build_parser().parse_args(argv)
     try:
         return COMMANDS[a.cmd](a)
     except BenchError as e:
@@ -229,18 +237,6 @@ def main(argv=None) -> int:
         print("interrupted: finished episodes are saved; run the same command to resume",
               file=sys.stderr)
         return 130
-
-
-def _extend(ap) -> None:
-    """Subcommands added by later modules (serve, preview, benchmark) register here."""
-    import importlib
-
-    for mod in ("bench.cli_extra",):
-        try:
-            importlib.import_module(mod).extend(ap, COMMANDS)
-        except ModuleNotFoundError as e:
-            if e.name != mod:
-                raise
 
 
 if __name__ == "__main__":
