@@ -8,7 +8,6 @@ captioned with the realised parameters (for ``language``, the instruction).
 
 from __future__ import annotations
 
-import textwrap
 import zlib
 
 import numpy as np
@@ -167,7 +166,7 @@ def cmd_preview(a) -> int:
     sheet = render_sheet(canonical_suite(a.suite), a.task, rows, cell=a.cell, seed=a.seed,
                          init_state=a.init_state, wait_steps=a.wait_steps,
                          progress=None if a.quiet else lambda s: print(s, file=sys.stderr))
-    if not cv2.imwrite(a.out, sheet[..., ::-1]):
+    if not cv2.imwrite(a.out, sheet[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 9]):
         raise BenchError(f"could not write {a.out!r} (use a .png or .jpg name)")
     print(f"wrote {a.out} ({sheet.shape[1]}x{sheet.shape[0]})", file=sys.stderr)
     return 0
