@@ -32,7 +32,7 @@ def caption(name: str, realised: dict, instruction: str) -> str:
         if isinstance(v, float):
             v = f"{v:.3g}"
         elif isinstance(v, list):
-            v = "/".join(f"{x:.2g}" if isinstance(x, float) else str(x) for x in v)
+            v = "/".join(f"{x:.4g}" if isinstance(x, float) else str(x) for x in v)
         elif isinstance(v, dict):
             v = "/".join(f"{x:.2g}" for x in v.get("link_rgb", []))
         parts.append(f"{ABBREV.get(k, k)}={v}")

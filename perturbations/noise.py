@@ -161,14 +161,14 @@ def glass_blur(raw: np.ndarray, sev: int, rng, legacy: bool = True) -> np.ndarra
     rows = np.arange(d + 1, hl - d + 1)  # upstream: range(H - d, d, -1)
     cols = np.arange(d + 1, wl - d + 1)
     if rows.size and cols.size:
-        rr, cc = np.meshgrid(rows, cols, indexing="ij")
-        dst = (rr * w + cc).ravel()
+        rr, cc = (g.ravel() for g in np.meshgrid(rows, cols, indexing="ij"))
+        dst = rr * w + cc
         flat = x.reshape(-1, x.shape[2])
         for _ in range(iters):
-            dxy = rng.integers(-d, d, size=(2, dst.size))  # randint: high exclusive
-            sy = np.clip(rr.ravel() + dxy[1], 0, h - 1)
-            sx = np.clip(cc.ravel() + dxy[0], 0, w - 1)
-            flat[dst] = flat[sy * w + sx]
+            # randint's high bound is exclusive: shifts in [-d, d-1]
+            dxy = rng.integers(-d, d, size=(2, dst.size), dtype=np.int32)
+            src = np.clip(rr + dxy[1], 0, h - 1) * w + np.clip(cc + dxy[0], 0, w - 1)
+            flat[dst] = flat[src]
     return _to_u8(_gauss(x.astype(np.float32) / 255, sigma))
 
 
