@@ -209,7 +209,9 @@ def _perturbations(v: dict, level: int, assets: bool) -> tuple[list, str]:
         fidelity = "substitute"
         name = "layout" if "add" in v else dim
         params = {"level": level}
-        if name == "layout":
+        from perturbations import PERTURBATIONS
+
+        if name == "layout" and "distractors" in PERTURBATIONS.get("layout").params_schema:
             params["distractors"] = min(5, max(1, level))
         perts.append((name, params))
     return perts, fidelity

@@ -99,7 +99,8 @@ def build_tables(rows: list[dict], detail: bool = False) -> list[Table]:
         if r["suite"] == "libero_plus":
             plus.add(r, r["dimension"])
             by_suite.add(r, r["dimension"], f"{r['policy']} / {r['task_suite']}")
-            by_level.add(r, r["dimension"], f"{r['policy']} / L{r.get('level') or '?'}")
+            lvl = f"L{r['level']}" if r.get("level") else "no level"
+            by_level.add(r, r["dimension"], f"{r['policy']} / {lvl}")
         elif r["dimension"] == "clean":
             clean.add(r, r["task_suite"])
         else:

@@ -97,3 +97,24 @@ def test_report_refuses_missing_path(tmp_path):
         report.render([tmp_path / "nope"])
     with pytest.raises(BenchError, match="no episodes.csv"):
         report.render([tmp_path])
+
+
+def test_compare_known_answer(tmp_path):
+    """A wins 3 pairs, B wins 1, 2 ties: diff = (4-2)/6 in A's favour, exact McNemar p."""
+    a = [1, 1, 1, 0, 1, 0]
+    b = [0, 0, 0, 1, 1, 0]
+    rows = []
+    for i, (x, y) in enumerate(zip(a, b)):
+        for pol, s in (("A", x), ("B", y)):
+            r = row(pol, "libero_goal", 42, s, dimension="camera", plus=True)
+            r["scene_key"] = f"scene{i}"
+            rows.append(r)
+    d = write(tmp_path, rows)
+    md = report.render([d], compare=("A", "B"))
+    assert "| camera | 6 | 66.7 | 33.3 | +33.3 |" in md
+    assert f"| {stats.mcnemar_p(1, 3):.3g} | 3 | 1 |" in md
+    assert stats.mcnemar_p(1, 3) == pytest.approx(0.625)
+    from bench.errors import BenchError
+
+    with pytest.raises(BenchError, match="no ok rows for policy 'C'"):
+        report.render([d], compare=("A", "C"))
