@@ -92,3 +92,23 @@ def test_bad_input_is_one_line(tmp_path, args, msg):
     err = [ln for ln in p.stderr.splitlines() if ln.startswith("error:")]
     assert len(err) == 1 and msg in err[0] and "Traceback" not in p.stderr
     assert not (tmp_path / "r" / "episodes.csv").exists()
+
+
+def test_video_one_mp4_per_episode_named_by_outcome(tmp_path):
+    import cv2
+
+    out = tmp_path / "run"
+    run_bench("run", "--policy", "random", "--suite", "libero_object", "--tasks", "1",
+              "--episodes-per-task", "2", "--out", str(out), "--video", *FAST, check=True)
+    vids = sorted((out / "videos").glob("*.mp4"))
+    assert len(vids) == 2 and not list((out / "videos").glob(".*partial*"))
+    rs = {r["episode_key"][:8]: r for r in rows(out)}
+    for v in vids:
+        assert v.name.startswith("libero_object_task01_clean_init0") and v.name.endswith("_failure.mp4")
+        key = v.stem.split("_")[-2]
+        assert key in rs
+        cap = cv2.VideoCapture(str(v))
+        n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+        ok, frame = cap.read()
+        assert ok and frame.shape == (64, 128, 3)  # agentview | wrist
+        assert n == 2 + 6  # wait steps + policy steps
