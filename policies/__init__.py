@@ -10,6 +10,8 @@ from bench.registry import Registry
 POLICIES = Registry("policy")
 POLICIES.register("noop", "policies.builtin:NoopPolicy", help="holds still, gripper open")
 POLICIES.register("random", "policies.builtin:RandomPolicy", help="seeded uniform random actions")
+POLICIES.register("scripted", "policies.scripted:ScriptedPolicy",
+                  help="privileged-state scripted pick-and-place baseline (on/in goals)")
 POLICIES.register("fastwam", "policies.fastwam:FastWAMPolicy",
                   help="Fast-WAM (yuanty/fastwam libero_uncond_2cam224.pt), fastwam protocol")
 POLICIES.register("fastwam_joint", "policies.fastwam:FastWAMJointPolicy",
