@@ -27,6 +27,26 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
+def _vision_scripted():
+    from policies.scripted import ScriptedPolicy
+
+    class VisionScripted(ScriptedPolicy):
+        """The scripted baseline, made to read both camera images at every query (so neither
+        loop can skip rendering) while acting exactly as `scripted` does."""
+
+        name = "vision_scripted"
+        needs_images = True
+
+        def act(self, obs):
+            self.checksum = int(obs["agentview_image"].sum()) + int(obs["wrist_image"].sum())
+            return super().act(obs)
+
+    return VisionScripted
+
+
+VisionScripted = _vision_scripted()
+
+
 def specs_for(scn: dict):
     from bench.plan import RunConfig, plan
 
@@ -119,7 +139,8 @@ def child(mode: str, scn: dict) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scenarios", default="clean_openpi,clean_fastwam,plus,workers,memory")
-    ap.add_argument("--policy", default="random", help="must read both images at each query")
+    ap.add_argument("--policy", default="benchmarks.throughput:VisionScripted",
+                    help="must read both images at each query")
     ap.add_argument("--max-steps", type=int, default=60)
     ap.add_argument("--episodes", type=int, default=3, help="per task")
     ap.add_argument("--child")
