@@ -111,6 +111,7 @@ def _peak_children() -> float:
 
 
 def scenarios(policy: str, steps: int, episodes: int) -> dict:
+    steps = steps or None  # 0: the protocol's own step limits
     base = {"policy": policy, "suite": "libero_spatial", "tasks": (0, 1),
             "episodes_per_task": episodes, "max_steps": steps, "image_size": 256}
     plus_extra = {"task_suites": "libero_spatial", "dimensions": "camera,robot,language,noise,layout",
@@ -123,7 +124,7 @@ def scenarios(policy: str, steps: int, episodes: int) -> dict:
         "workers": {"config": {**base, "tasks": (0, 1, 2, 3), "episodes_per_task": 2,
                                "image_size": 128}},
         "memory": {"config": {**base, "tasks": (0,), "episodes_per_task": 50,
-                              "seeds": (42, 43, 44, 45), "max_steps": 5, "wait_steps": 1,
+                              "seeds": (42, 43, 44, 45), "max_steps": 10, "wait_steps": 1,
                               "image_size": 64}},
     }
 
@@ -141,7 +142,7 @@ def main() -> None:
     ap.add_argument("--scenarios", default="clean_openpi,clean_fastwam,plus,workers,memory")
     ap.add_argument("--policy", default="benchmarks.throughput:VisionScripted",
                     help="must read both images at each query")
-    ap.add_argument("--max-steps", type=int, default=60)
+    ap.add_argument("--max-steps", type=int, default=0, help="0: the protocol's limits")
     ap.add_argument("--episodes", type=int, default=3, help="per task")
     ap.add_argument("--child")
     ap.add_argument("--spec")
