@@ -138,7 +138,14 @@ class LiberoEnv:
             self._env.seed(seed)
         self._env.reset()
         if options.get("init_state") is not None:
-            self._env.set_init_state(np.asarray(options["init_state"]))
+            state = np.asarray(options["init_state"])
+            for p, realised in self._perturbations:
+                state = p.init_state(self, state, realised)
+            m = self.model
+            if state.size != 1 + m.nq + m.nv:
+                raise EpisodeError("reset", f"the init state has {state.size} values; this scene "
+                                   f"needs {1 + m.nq + m.nv} (time, qpos, qvel)")
+            self._env.set_init_state(state)
         for p, realised in self._perturbations:
             p.after_reset(self, realised)
         self.sim.forward()

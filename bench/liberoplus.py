@@ -191,6 +191,15 @@ def stratified_sample(vs: list[dict], n: int, seed: int = 0) -> list[dict]:
     return [v for v in vs if id(v) in keep]
 
 
+def added_count(v: dict) -> int:
+    """How many objects an official ``_add_N`` variant adds (0 if its BDDL is unreadable)."""
+    try:
+        text = (data_root() / "bddl_files" / v["task_suite"] / f"{v['name']}.bddl").read_text()
+    except OSError:
+        return 0
+    return len(re.findall(r"\(On\s+\S+\s+\S*add_object_region", text))
+
+
 def _perturbations(v: dict, level: int, assets: bool) -> tuple[list, str]:
     """The transforms that realise one official variant, and its fidelity."""
     view = v.get("view", [0, 0, 100, 0, 0])
@@ -212,7 +221,8 @@ def _perturbations(v: dict, level: int, assets: bool) -> tuple[list, str]:
         from perturbations import PERTURBATIONS
 
         if name == "layout" and "distractors" in PERTURBATIONS.get("layout").params_schema:
-            params["distractors"] = min(5, max(1, level))
+            # upstream's own count (its objects need assets.zip); the task's objects stay put
+            params = {"distractors": added_count(v) or min(5, max(1, level))}
         perts.append((name, params))
     return perts, fidelity
 

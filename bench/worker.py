@@ -17,7 +17,7 @@ import numpy as np
 from bench.errors import BenchError, EpisodeError
 from bench.spec import EpisodeSpec, canonical_json
 
-MAX_SCENES = 2  # built envs kept per worker (LRU)
+MAX_SCENES = 1  # built scenes kept per worker (LRU); one LIBERO scene holds ~1.7 GB here
 
 
 def spec_rng(spec: EpisodeSpec, name: str) -> np.random.Generator:
@@ -62,10 +62,12 @@ class Worker:
         self.slots = 1
         self._init_cache: dict = {}
 
-    def env_for(self, spec: EpisodeSpec, slot: int = 0):
+    def env_for(self, spec: EpisodeSpec, slot: int = 0, scene: str | None = None):
+        """The built scene ``scene`` (default the spec's), reused while it stays in the LRU."""
         from bench.env import LiberoEnv
 
-        key = (spec.scene, spec.image_size, slot)
+        scene = scene or spec.scene
+        key = (scene, spec.image_size, slot)
         if key in self.envs:
             self.envs.move_to_end(key)
             return self.envs[key]
@@ -73,15 +75,15 @@ class Worker:
             _, old = self.envs.popitem(last=False)
             old.close()
         try:
-            env = LiberoEnv(spec.scene, image_size=spec.image_size, hard_reset=self.hard_reset,
+            env = LiberoEnv(scene, image_size=spec.image_size, hard_reset=self.hard_reset,
                             render_every_step=self.render_every_step)
         except Exception as e:
             raise EpisodeError("env_build", f"{type(e).__name__}: {e}") from e
         self.envs[key] = env
         return env
 
-    def drop_env(self, spec: EpisodeSpec, slot: int = 0) -> None:
-        env = self.envs.pop((spec.scene, spec.image_size, slot), None)
+    def drop_env(self, spec: EpisodeSpec, slot: int = 0, scene: str | None = None) -> None:
+        env = self.envs.pop((scene or spec.scene, spec.image_size, slot), None)
         if env is not None:
             env.close()
 
@@ -105,6 +107,19 @@ class Worker:
                 raise EpisodeError("perturb", f"{type(e).__name__}: {e}") from e
         return out
 
+    @staticmethod
+    def scene_for(spec: EpisodeSpec, perts: list) -> str:
+        """The scene file to build: the spec's, or the one a scene-rebuilding perturbation
+        (adding objects) writes for its realised parameters."""
+        scene = spec.scene
+        for p, realised in perts:
+            if p.rebuilds_scene:
+                try:
+                    scene = p.scene(scene, realised) or scene
+                except Exception as e:
+                    raise EpisodeError("perturb", f"{type(e).__name__}: {e}") from e
+        return scene
+
     def start(self, spec: EpisodeSpec, attempt: int, slot: int = 0) -> dict:
         """Build what the episode needs; returns its slot state (row, generator, first obs)."""
         from bench.episode import episode_steps
@@ -112,10 +127,11 @@ class Worker:
         row = base_row(spec)
         row.update(attempt=attempt, protocol=self.protocol, worker=self.wid)
         st = {"spec": spec, "row": row, "slot": slot, "t0": time.perf_counter(), "gen": None,
-              "obs": None, "recorder": None}
+              "obs": None, "recorder": None, "scene": None}
         try:
-            env = self.env_for(spec, slot)
             perts = self.perturbations(spec)
+            st["scene"] = self.scene_for(spec, perts)
+            env = self.env_for(spec, slot, st["scene"])
             if perts:
                 row["variant"] = canonical_json({p.name: r for p, r in perts})
                 levels = [p.level(r) for p, r in perts if p.level(r) is not None]
@@ -127,6 +143,8 @@ class Worker:
             st["gen"] = episode_steps(env, self.policy, spec, self.init_state(spec), perts,
                                       st["recorder"])
             self.advance(st, None)
+            if perts:  # after_reset may record what it realised in the scene (placed objects)
+                row["variant"] = canonical_json({p.name: r for p, r in perts})
         except (EpisodeError, BenchError) as e:
             self.fail(st, e)
         return st
@@ -148,7 +166,7 @@ class Worker:
     def fail(self, st: dict, e: Exception) -> None:
         phase = getattr(e, "phase", "config")
         if phase in ("env_build", "reset", "step", "render", "sim_unstable"):
-            self.drop_env(st["spec"], st["slot"])
+            self.drop_env(st["spec"], st["slot"], st.get("scene"))
         st["obs"] = None
         st["row"].update(status="error", error=str(e)[:500], success="", steps="",
                          wall_s=round(time.perf_counter() - st["t0"], 3))

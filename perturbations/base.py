@@ -8,8 +8,15 @@ wrapper (``bench.env.LiberoEnv``) and must only edit MuJoCo model/data arrays th
 env restores before every reset, so nothing leaks from one episode into the next.
 
 Order in which ``LiberoEnv`` calls the hooks on each reset:
-    instruction -> before_reset -> (robosuite soft reset, init state) -> after_reset
+    instruction -> before_reset -> (robosuite soft reset) -> init_state -> (set init state)
+    -> after_reset
 and on every rendered frame: observation.
+
+Only a perturbation with ``rebuilds_scene`` (adding objects) changes the model itself: the worker
+calls its ``scene(base_bddl, realised)`` right after ``sample`` and builds (or reuses, keyed by
+path) the BDDL file it returns instead of the task's; ``scene`` may add what it decided from the
+base file (the added objects) to ``realised``. Its ``init_state`` maps the task's init state onto
+the rebuilt scene's longer state vector.
 """
 
 from __future__ import annotations
@@ -26,7 +33,7 @@ class Perturbation:
     dimension: ClassVar[str] = "clean"
     #: valid user parameter names and their types; unknown keys are refused with this list
     params_schema: ClassVar[dict[str, type]] = {}
-    #: True only where the scene must be rebuilt (adding objects)
+    #: True only where the scene must be rebuilt (adding objects); an instance may set its own
     rebuilds_scene: ClassVar[bool] = False
     #: True when physics is untouched (camera, light, background, noise, robot appearance)
     visual_only: ClassVar[bool] = False
@@ -49,6 +56,16 @@ class Perturbation:
 
     def instruction(self, text: str, realised: dict) -> str:
         return text
+
+    def scene(self, base_bddl: str, realised: dict) -> str | None:
+        """The BDDL file to build instead of ``base_bddl`` (None: the base scene). Only called
+        when ``rebuilds_scene``; must be a pure function of its arguments."""
+        return None
+
+    def init_state(self, env, state: np.ndarray, realised: dict) -> np.ndarray:
+        """The flattened MuJoCo state to set for the task's init state ``state`` (after
+        robosuite's reset, before ``after_reset``); a rebuilt scene maps it onto its own joints."""
+        return state
 
     def before_reset(self, env, realised: dict) -> None:
         """Runs before robosuite's reset (e.g. initial joint targets)."""
