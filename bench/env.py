@@ -47,6 +47,10 @@ class LiberoEnv:
         configure_libero()
         from libero.libero.envs import OffScreenRenderEnv
 
+        from bench.liberoplus_assets import ensure_registered
+
+        ensure_registered(bddl_file)  # LIBERO-Plus classes a harness-written BDDL names (else no-op)
+
         self.bddl_file = bddl_file
         self.image_size = int(image_size)
         self.cameras = tuple(cameras)

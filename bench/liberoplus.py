@@ -211,10 +211,8 @@ def _perturbations(v: dict, level: int, assets: bool) -> tuple[list, str]:
     elif dim == "noise":
         perts.append(("noise", {"code": v["noise"]}))
     elif dim in ("light", "background") or "add" in v:
-        if assets:
-            raise BenchError("--liberoplus-assets: building upstream's light, background and "
-                             "add-object scenes is not implemented yet; drop the flag to run them "
-                             "as fidelity=substitute")
+        if assets:  # upstream's own scene, built from assets.zip (bench.liberoplus_assets)
+            return perts, fidelity
         fidelity = "substitute"
         name = "layout" if "add" in v else dim
         params = {"level": level}
@@ -253,6 +251,12 @@ def plan(cfg) -> list:
         if "layout_level" in v:
             scene = str(root / suite / f"{v['name']}.bddl")
             init_path = init_file(suite, v["name"], v)[0]
+        if assets and (v["dimension"] in ("light", "background") or "add" in v):
+            from bench.liberoplus_assets import prepare
+
+            scene = prepare(extra["liberoplus_assets"], suite, v["name"])
+            if "add" in v:  # the variant's own state, with the added objects' free joints
+                init_path = init_file(suite, v["name"], v)[0]
         if (suite, v["id"]) in BROKEN:
             flags.append(BROKEN[(suite, v["id"])])
         if official:
