@@ -105,11 +105,19 @@ class LiberoEnv:
         self._dirty_textures.add(int(tex_id))
         self._upload(int(tex_id))
 
+    def _make_current(self) -> None:
+        """robosuite renders into whichever GL context was made current last; with several envs
+        in one process (--envs-per-worker, a rebuilt scene) that may be another env's."""
+        ctx = self.sim._render_context_offscreen
+        if ctx is not None:
+            ctx.gl_ctx.make_current()
+
     def _upload(self, tex_id: int) -> None:
         import mujoco
 
         ctx = self.sim._render_context_offscreen
         if ctx is not None:
+            self._make_current()
             mujoco.mjr_uploadTexture(self.model, ctx.con, tex_id)
 
     def _restore(self) -> None:
@@ -204,6 +212,7 @@ class LiberoEnv:
     def images(self) -> dict[str, np.ndarray]:
         """Upright uint8 HxWx3 images of the current state, after perturbation hooks."""
         out = {}
+        self._make_current()
         for cam in self.cameras:
             key = f"{CAMERAS[cam]}_image"
             if self.render_every_step and key in self._raw_obs:

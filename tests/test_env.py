@@ -78,3 +78,23 @@ def test_soft_reset_matches_hard_reset(spatial_task0, init_states):
     divergence = np.abs(trajs[0] - trajs[1]).max()
     print(f"soft vs hard reset: max joint divergence over 25 steps = {divergence:.3e} rad")
     assert divergence == 0.0
+
+
+def test_two_envs_in_one_process_render_their_own_scene(libero_env, init_states):
+    """robosuite renders into the last-made-current GL context; the wrapper makes its own current."""
+    from bench.env import LiberoEnv
+    from bench.suites import load_init_states, suite_tasks
+
+    libero_env.reset(seed=0, options={"init_state": init_states[0]})
+    alone = libero_env.images()["agentview"]
+    other_task = suite_tasks("libero_goal")[0]
+    other = LiberoEnv(other_task.bddl_file, image_size=64)
+    try:
+        other.reset(seed=0, options={"init_state": load_init_states(other_task.init_states_file)[0]})
+        theirs = other.images()["agentview"]
+        assert np.array_equal(libero_env.images()["agentview"], alone)
+        assert np.array_equal(other.images()["agentview"], theirs)
+        assert not np.array_equal(alone, theirs)
+    finally:
+        other.close()
+    assert np.array_equal(libero_env.images()["agentview"], alone)
