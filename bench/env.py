@@ -69,6 +69,8 @@ class LiberoEnv:
         # robosuite's soft reset leaves the gripper's incremental action from the last episode;
         # a hard reset starts it from zero. Restoring it makes soft reset match hard reset.
         self._gripper_action0 = np.array(self._env.env.robots[0].gripper.current_action)
+        # A hard reset rebuilds the robot objects from robot_configs: keep their pristine copy.
+        self._robot_configs0 = [dict(c) for c in self._env.env.robot_configs]
         self._dirty_textures: set[int] = set()
         self._raw_obs: dict = {}
         self.frames_rendered = 0
@@ -142,6 +144,9 @@ class LiberoEnv:
         self._instruction = text
         robot = self._env.env.robots[0]
         robot.init_qpos = np.array(robot.robot_model.init_qpos)
+        for cfg, cfg0 in zip(self._env.env.robot_configs, self._robot_configs0):
+            cfg.clear()
+            cfg.update(cfg0)
         robot.gripper.current_action = self._gripper_action0.copy()
         for p, realised in self._perturbations:
             p.before_reset(self, realised)
@@ -149,6 +154,7 @@ class LiberoEnv:
             np.random.seed(seed % 2**32)
             self._env.seed(seed)
         self._env.reset()
+        self._place_fixtures(seed)
         if options.get("init_state") is not None:
             state = np.asarray(options["init_state"])
             for p, realised in self._perturbations:
@@ -165,6 +171,29 @@ class LiberoEnv:
         self._raw_obs = self._env.env._get_observations()
         self._frame_rng = np.random.default_rng(seed)
         return self._obs(), {"instruction": self._instruction}
+
+    def _place_fixtures(self, seed) -> None:
+        """Place LIBERO's fixtures (cabinets, stoves, ...) as a function of the episode seed.
+
+        LIBERO samples fixture poses into the *model* on every reset from the global RNG, and init
+        states do not cover them. A hard reset consumes RNG draws while reloading the model, a soft
+        one does not, so the same seed put a cabinet up to ~1 cm apart between the two (and in
+        upstream's loop fixtures depend on everything that ran before). Re-sampling them with the
+        same sampler from a generator seeded by the episode makes the scene a function of the spec
+        and soft reset identical to hard reset.
+        """
+        e = self._env.env
+        if e.deterministic_reset or not getattr(e, "fixtures_dict", None):
+            return
+        np.random.seed((0 if seed is None else seed) % 2**32)
+        placements = e.placement_initializer.sample()
+        m = self.sim.model
+        for pos, quat, obj in placements.values():
+            if obj.name in e.fixtures_dict:
+                bid = m.body_name2id(obj.root_body)
+                m.body_pos[bid] = pos
+                m.body_quat[bid] = quat
+        self.sim.forward()
 
     def step(self, action):
         action = np.asarray(action, dtype=np.float64)

@@ -132,7 +132,9 @@ class RobotPerturbation(Perturbation):
 
     def before_reset(self, env, realised: dict) -> None:
         if "qpos" in realised and realised.get("mode") == "liberoplus":
+            # The live robot (soft reset) and its config (a hard reset rebuilds the robot from it).
             env.robosuite_env.robots[0].init_qpos = np.array(realised["qpos"])
+            env.robosuite_env.robot_configs[0]["initial_qpos"] = np.array(realised["qpos"])
 
     def after_reset(self, env, realised: dict) -> None:
         if "qpos" in realised and realised.get("mode") == "start":

@@ -61,23 +61,30 @@ def test_steps_render_nothing(libero_env, init_states):
     assert term is False and trunc is False
 
 
-def test_soft_reset_matches_hard_reset(spatial_task0, init_states):
-    """Cheap reset keeps outcomes: a fixed action sequence gives the same trajectory."""
+@pytest.mark.parametrize("task_id", [0, 4])  # task 4 has fixtures (a cabinet) LIBERO re-places
+def test_soft_reset_matches_hard_reset(task_id):
+    """Cheap reset keeps outcomes: a fixed action sequence gives the same trajectory, on the first
+    episode of a fresh env and after a previous one."""
     from bench.env import LiberoEnv
+    from bench.suites import load_init_states, suite_tasks
 
+    task = suite_tasks("libero_spatial")[task_id]
+    init = load_init_states(task.init_states_file)
     actions = np.random.default_rng(0).uniform(-1, 1, size=(25, 7))
-    trajs = []
+    trajs, fixtures = {}, {}
     for hard in (True, False):
-        env = LiberoEnv(spatial_task0.bddl_file, image_size=32, hard_reset=hard)
-        qs = []
-        for ep in range(2):  # the second episode runs after a reset of the chosen kind
-            env.reset(seed=7, options={"init_state": init_states[0]})
-            qs = [env.step(a)[0]["joint_pos"] for a in actions]
-        trajs.append(np.array(qs))
+        env = LiberoEnv(task.bddl_file, image_size=32, hard_reset=hard)
+        for ep in range(2):
+            env.reset(seed=7 + ep, options={"init_state": init[ep]})
+            fixtures[hard, ep] = env.model.body_pos.copy()
+            trajs[hard, ep] = np.array([env.step(a)[0]["joint_pos"] for a in actions])
         env.close()
-    divergence = np.abs(trajs[0] - trajs[1]).max()
-    print(f"soft vs hard reset: max joint divergence over 25 steps = {divergence:.3e} rad")
-    assert divergence == 0.0
+    for ep in range(2):
+        divergence = np.abs(trajs[True, ep] - trajs[False, ep]).max()
+        print(f"task {task_id} episode {ep}: soft vs hard reset, max joint divergence over 25 "
+              f"steps = {divergence:.3e} rad")
+        assert divergence == 0.0
+        assert np.array_equal(fixtures[True, ep], fixtures[False, ep])
 
 
 def test_two_envs_in_one_process_render_their_own_scene(libero_env, init_states):
@@ -98,3 +105,24 @@ def test_two_envs_in_one_process_render_their_own_scene(libero_env, init_states)
     finally:
         other.close()
     assert np.array_equal(libero_env.images()["agentview"], alone)
+
+
+def test_robot_liberoplus_mode_survives_a_hard_reset(spatial_task0, init_states):
+    """A hard reset rebuilds the robot from its config: the perturbation must reach both."""
+    from bench.env import LiberoEnv
+    from perturbations.robot import RobotPerturbation
+
+    p = RobotPerturbation(index=250, mode="liberoplus")
+    realised = p.sample(np.random.default_rng(0))
+    actions = np.zeros((15, 7))
+    trajs = {}
+    for hard in (True, False):
+        env = LiberoEnv(spatial_task0.bddl_file, image_size=32, hard_reset=hard)
+        for perturbed in (True, False):  # the clean episode after must be clean again
+            env.reset(seed=1, options={"init_state": init_states[0],
+                                       "perturbations": [(p, realised)] if perturbed else []})
+            trajs[hard, perturbed] = np.array([env.step(a)[0]["joint_pos"] for a in actions])
+        env.close()
+    assert np.array_equal(trajs[True, True], trajs[False, True])
+    assert np.array_equal(trajs[True, False], trajs[False, False])
+    assert np.abs(trajs[True, True] - trajs[True, False]).max() > 1e-3
