@@ -232,7 +232,6 @@ def test_scene_file_adds_only_objects(tmp_path, monkeypatch, spatial_task0):
 
 
 def test_liberoplus_add_variants_use_upstream_counts():
-    pytest.importorskip("liberoplus")
     import collections
 
     from bench import liberoplus as lp

@@ -108,7 +108,7 @@ def test_ast_finds_every_light_and_background_problem_class():
             assert (dim != "light") or "/lights/" in xml
     assert resolve_problem("libero_tabletop_manipulation_tabletop_light_sync_modified_0")[2] == \
         LIGHT_XML
-    assert not any(m.startswith("liberoplus") for m in sys.modules)
+    assert [m for m in sys.modules if m.split(".")[0] == "liberoplus"] == []
 
 
 def _run(out, dim, assets, *extra):

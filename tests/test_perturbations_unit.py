@@ -150,7 +150,7 @@ def _scipy_upstream(view, p0, q0):
 
 @pytest.mark.parametrize("scene", ["tabletop", "floor", "living_room", "study"])
 def test_camera_upstream_formula_matches_scipy_reference(scene):
-    pytest.importorskip("scipy")
+    import scipy  # noqa: F401
     from perturbations.camera import NOMINAL, upstream_pose
 
     rng = np.random.default_rng(3)
@@ -244,7 +244,7 @@ def test_motion_blur_matches_upstream_orientation():
 
 
 def test_gaussian_blur_matches_skimage_convention():
-    ndi = pytest.importorskip("scipy.ndimage")
+    import scipy.ndimage as ndi
     from perturbations.noise import gaussian_blur
 
     img = _scene(48)
@@ -257,7 +257,7 @@ def test_gaussian_blur_matches_skimage_convention():
 
 
 def test_zoom_blur_matches_scipy_zoom_reference():
-    ndi = pytest.importorskip("scipy.ndimage")
+    import scipy.ndimage as ndi
     from perturbations.noise import ZOOM, zoom_blur
 
     img = _scene(64)

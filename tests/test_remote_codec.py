@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from policies import codec
 
-openpi = pytest.importorskip("openpi_client.msgpack_numpy")
+import openpi_client.msgpack_numpy as openpi
 
 SAMPLES = [
     {"observation/image": np.arange(2 * 3 * 3, dtype=np.uint8).reshape(2, 3, 3),

@@ -23,7 +23,7 @@ from policies.base import Policy  # noqa: E402
 from policies.serve import Batcher, PolicyServer, wire_to_obs  # noqa: E402
 from tests.standins.serving import ServeProcess  # noqa: E402
 
-wcp = pytest.importorskip("openpi_client.websocket_client_policy")
+import openpi_client.websocket_client_policy as wcp
 # openpi-client 0.1.2 calls websockets' connect() the pre-17 way; that warning is theirs.
 pytestmark = pytest.mark.filterwarnings("ignore:connect\\(\\) must be used:DeprecationWarning")
 KEY = "s3cret-key"

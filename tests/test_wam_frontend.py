@@ -74,7 +74,7 @@ def test_model_image_concatenates_agentview_then_wrist_without_rotating():
 
 
 def test_image_tensor_scales_after_the_cast_like_upstream():
-    torch = pytest.importorskip("torch")
+    import torch as torch
     x = np.array([[[0] * 3, [64] * 3, [128] * 3, [255] * 3]], np.uint8)  # 1x4
     f32 = wam.image_tensor(x, dtype=torch.float32)
     assert tuple(f32.shape) == (1, 3, 1, 4)
@@ -195,7 +195,7 @@ def _obs(value=128, size=32):
 
 @pytest.mark.parametrize("name", ["fastwam", "fastwam_joint", "dreamwam", "dreamwam_uncond"])
 def test_adapter_act_with_standin(tmp_path, name):
-    pytest.importorskip("torch")
+    import torch  # noqa: F401
     stats = tmp_path / "stats.json"
     stats.write_text(json.dumps(DREAM_STATS))
     pol = make_policy(name, {"model_factory": FACTORY, "stats": str(stats), "device": "cpu",
@@ -224,7 +224,7 @@ def test_adapter_act_with_standin(tmp_path, name):
 
 
 def test_denormalisation_with_fastwam_stats(tmp_path):
-    pytest.importorskip("torch")
+    import torch  # noqa: F401
     stats = tmp_path / "dataset_stats.json"
     # action dim0 in [0, 4]: scale 0.5, offset -1 -> y = 0 gives 2, y = 1 gives 4.
     stats.write_text(json.dumps(fastwam_stats([-1.0] * 8, [1.0] * 8, [0.0] * 6 + [0.0],
@@ -238,7 +238,7 @@ def test_denormalisation_with_fastwam_stats(tmp_path):
 
 
 def test_adapter_errors_name_the_fix(tmp_path):
-    pytest.importorskip("torch")
+    import torch  # noqa: F401
     stats = tmp_path / "stats.json"
     stats.write_text(json.dumps(DREAM_STATS))
     with pytest.raises(DependencyNotInstalled, match=r"yuantianyuan01/FastWAM.*pip install -e \."):

@@ -21,7 +21,7 @@ STATS = {"state": {"min": [-1.0] * 8, "max": [1.0] * 8},
 
 @pytest.fixture
 def upstream(monkeypatch):
-    pytest.importorskip("torch")
+    import torch  # noqa: F401
     monkeypatch.syspath_prepend(str(UPSTREAM))
     yield
     for name in [m for m in sys.modules if m.split(".")[0] in ("dreamwam", "fastwam")]:
