@@ -158,6 +158,10 @@ class LocalExecutor:
                      "video_dir": str(rd.path / "videos") if opts.video else None,
                      "env": {k: os.environ[k] for k in ("MUJOCO_GL", "PYOPENGL_PLATFORM",
                                                         "LIBERO_CONFIG_PATH") if k in os.environ}}
+        if opts.workers > 1 and "LP_NUM_THREADS" not in os.environ:
+            # Mesa's CPU renderer (llvmpipe) starts a thread per core in every process; with
+            # several workers they only contend, so each renders on one thread.
+            self.args["env"]["LP_NUM_THREADS"] = "1"
         self.workers: dict[int, dict] = {}
         self.next_wid = 0
         self.attempts: collections.Counter = collections.Counter()
