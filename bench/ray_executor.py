@@ -166,16 +166,7 @@ class RayExecutor(LocalExecutor):
         self._state[wid] = {"scene": None, "since": None}
 
     def dispatch(self, wid: int) -> None:
-        w = self._state[wid]
-        batch = []
-        while len(batch) < self.k:
-            spec = self.next_spec(w)
-            if spec is None:
-                break
-            self.attempts[spec.episode_key] += 1
-            batch.append(spec)
-            if not self.groups.get(spec.scene):
-                break
+        batch = self.take_batch(self._state[wid])
         if batch:
             ref = self.actors[wid].run_batch.remote(
                 [(s.to_dict(), self.attempts[s.episode_key]) for s in batch])
@@ -203,17 +194,9 @@ class RayExecutor(LocalExecutor):
         return settled
 
     def lost(self, wid, batch, t0, reason, mine) -> int:
-        from bench.worker import base_row
-
         self.ray.kill(self.actors.pop(wid))
         self._state.pop(wid, None)
-        settled = 0
-        for spec in batch:
-            row = base_row(spec)
-            row.update(status="error", error=reason, attempt=self.attempts[spec.episode_key],
-                       protocol=self.cfg.protocol, worker=wid, success="", steps="",
-                       wall_s=round(time.time() - t0, 3))
-            settled += self.record(spec, row)
+        settled = sum(self.infra_error(spec, reason, wid, t0) for spec in batch)
         if any(self.groups.values()):
             self.spawn_actor(mine)
         print(f"warning: replaced Ray worker {wid}: {reason}", file=sys.stderr)

@@ -235,18 +235,23 @@ class LocalExecutor:
                 return dq.popleft()
         return None
 
+    def take_batch(self, w: dict) -> list[EpisodeSpec]:
+        """Up to ``envs_per_worker`` specs for one worker, all from one scene."""
+        batch: list[EpisodeSpec] = []
+        while len(batch) < self.k:
+            spec = self.next_spec(w)
+            if spec is None:
+                break
+            self.attempts[spec.episode_key] += 1
+            batch.append(spec)
+            if not self.groups.get(spec.scene):
+                break
+        return batch
+
     def assign(self) -> None:
         for w in self.workers.values():
             if w["ready"] and not w["specs"]:
-                batch = []
-                while len(batch) < self.k:
-                    spec = self.next_spec(w)
-                    if spec is None:
-                        break
-                    self.attempts[spec.episode_key] += 1
-                    batch.append(spec)
-                    if not self.groups.get(spec.scene):
-                        break  # keep a batch within one scene
+                batch = self.take_batch(w)
                 if not batch:
                     return
                 w["specs"] = {s.episode_key: s for s in batch}
@@ -287,9 +292,17 @@ class LocalExecutor:
         self.progress.update(row)
         return 1
 
-    def check_health(self) -> int:
+    def infra_error(self, spec: EpisodeSpec, reason: str, wid: int, since: float) -> int:
+        """Record an episode lost with its worker (died, hung); returns as ``record`` does."""
         from bench.worker import base_row
 
+        row = base_row(spec)
+        row.update(status="error", error=reason, attempt=self.attempts[spec.episode_key],
+                   protocol=self.cfg.protocol, worker=wid, success="", steps="",
+                   wall_s=round(time.time() - since, 3))
+        return self.record(spec, row)
+
+    def check_health(self) -> int:
         settled = 0
         for wid, w in list(self.workers.items()):
             alive = w["proc"].is_alive()
@@ -305,11 +318,7 @@ class LocalExecutor:
                 reason = f"worker: process died (exit code {w['proc'].exitcode})"
             del self.workers[wid]
             for spec in w["specs"].values():
-                row = base_row(spec)
-                row.update(status="error", error=reason, attempt=self.attempts[spec.episode_key],
-                           protocol=self.cfg.protocol, worker=wid, success="", steps="",
-                           wall_s=round(time.time() - w["since"], 3))
-                settled += self.record(spec, row)
+                settled += self.infra_error(spec, reason, wid, w["since"])
             if not w["ready"] and not w["specs"]:
                 raise BenchError(f"a worker died while starting ({reason}); run with --workers 1 "
                                  "to see its error")

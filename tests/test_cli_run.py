@@ -112,3 +112,25 @@ def test_video_one_mp4_per_episode_named_by_outcome(tmp_path):
         ok, frame = cap.read()
         assert ok and frame.shape == (64, 128, 3)  # agentview | wrist
         assert n == 2 + 6  # wait steps + policy steps
+
+
+def test_envs_per_worker_steps_in_lockstep_with_one_batched_call(tmp_path):
+    """K envs per worker: one act_batch per round for all K, same rows and images as K = 1."""
+    out = {}
+    for k in (1, 2):
+        log = tmp_path / f"log{k}.jsonl"
+        d = tmp_path / f"k{k}"
+        run_bench("run", "--policy", "tests.standins.batch_policy:BatchStandIn", "--policy-arg",
+                  f"log={log}", "--suite", "libero_spatial", "--tasks", "0",
+                  "--episodes-per-task", "2", "--envs-per-worker", str(k), "--out", str(d), *FAST,
+                  check=True)
+        calls = [json.loads(x) for x in log.read_text().splitlines()] if log.exists() else []
+        out[k] = ({r["scene_key"]: (r["success"], r["steps"]) for r in rows(d)}, calls)
+    assert out[1][0] == out[2][0] and len(out[2][0]) == 2
+    assert out[1][1] == []  # one env per worker: plain act(), no batch
+    assert [c["n"] for c in out[2][1]] == [2, 2]  # 6 steps, replan 5: two rounds of two
+    first = {}
+    for c in out[2][1]:
+        for key, checksum in c["images"].items():
+            first.setdefault(key, checksum)
+    assert len(set(first.values())) == 2  # two envs, two different scenes' frames (init 0 / 1)
