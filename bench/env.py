@@ -1,8 +1,15 @@
 """The gymnasium-style wrapper around LIBERO's OffScreenRenderEnv.
 
 Non-obvious behaviours:
-- Images are rendered on demand (``images()``), not on every physics step, unless
-  ``render_every_step=True`` (the standard loop, used as the benchmark baseline).
+- Images are rendered on demand, not on every physics step, unless ``render_every_step=True``
+  (the standard loop, used as the benchmark baseline). A step that a consumer will read images
+  after is asked for them (``step(action, render=True)``): they are rendered at the substep where
+  robosuite's camera observables would sample, one substep before the end of the control step,
+  so they are the pixels the standard loop's observation holds. ``images()`` after a step that
+  did not ask raises instead of rendering a state the standard loop never shows.
+- Steps run through ``bench.fast_step.FastStepper``: robosuite's step, bit-identical, without
+  its redundant forward passes and per-substep Python (``fast_step=False``: robosuite's own
+  control code inside the same loop).
 - MuJoCo renders upside down; images are rotated 180 degrees (``img[::-1, ::-1]``) here and
   nowhere else, which is the orientation LIBERO policies were trained on.
 - Reset is robosuite's soft reset by default (``hard_reset=False``): the model and GL context are
@@ -41,7 +48,8 @@ class LiberoEnv:
     """
 
     def __init__(self, bddl_file: str, image_size: int = 256, hard_reset: bool = False,
-                 render_every_step: bool = False, cameras: Sequence[str] = ("agentview", "wrist")):
+                 render_every_step: bool = False, cameras: Sequence[str] = ("agentview", "wrist"),
+                 fast_step: bool = True):
         if image_size < 8 or image_size > 2048:
             raise ValueError(f"image_size must be in [8, 2048], got {image_size}")
         configure_libero()
@@ -74,6 +82,12 @@ class LiberoEnv:
         self._dirty_textures: set[int] = set()
         self._raw_obs: dict = {}
         self.frames_rendered = 0
+        from bench.fast_step import FastStepper
+
+        # the standard loop (render_every_step) keeps robosuite's own step, camera observables and all
+        self._stepper = None if render_every_step else FastStepper(self._env.env, fast=fast_step)
+        self._frames: dict | None = None  # raw frames sampled during the last step
+        self._frames_stale = False  # stepped without asking for frames
 
     # --- model access for perturbations -------------------------------------------------
     @property
@@ -170,6 +184,7 @@ class LiberoEnv:
         self._env.env._update_observables(force=True)
         self._raw_obs = self._env.env._get_observations()
         self._frame_rng = np.random.default_rng(seed)
+        self._frames, self._frames_stale = None, False
         return self._obs(), {"instruction": self._instruction}
 
     def _place_fixtures(self, seed) -> None:
@@ -195,9 +210,16 @@ class LiberoEnv:
                 m.body_quat[bid] = quat
         self.sim.forward()
 
-    def step(self, action):
+    def step(self, action, render: bool = False):
+        """One control step. ``render``: a consumer will read ``images()`` after it."""
         action = np.asarray(action, dtype=np.float64)
-        raw, reward, done, info = self._env.step(action)
+        if self._stepper is None:
+            raw, reward, done, info = self._env.step(action)
+        else:
+            self._frames, self._frames_stale = None, not render
+            raw, reward, done, info = self._stepper.step(action, self._sample if render else None)
+            if render and self._frames is None:
+                raise EpisodeError("render", "robosuite's observables did not sample during the step")
         self._raw_obs = raw
         self._check_stable()
         return self._obs(), float(reward), bool(done), False, info
@@ -238,19 +260,32 @@ class LiberoEnv:
         return {"goal": [list(g) for g in e.parsed_problem["goal_state"]], "objects": objects,
                 "eef_pos": np.array(self._raw_obs["robot0_eef_pos"])}
 
-    def images(self) -> dict[str, np.ndarray]:
-        """Upright uint8 HxWx3 images of the current state, after perturbation hooks."""
-        out = {}
+    def _render_raw(self) -> dict[str, np.ndarray]:
         self._make_current()
+        out = {}
         for cam in self.cameras:
-            key = f"{CAMERAS[cam]}_image"
-            if self.render_every_step and key in self._raw_obs:
-                img = self._raw_obs[key]
-            else:
-                img = self.sim.render(camera_name=CAMERAS[cam], width=self.image_size,
-                                      height=self.image_size)
-                self.frames_rendered += 1
-            out[cam] = np.ascontiguousarray(img[::-1, ::-1])
+            out[cam] = self.sim.render(camera_name=CAMERAS[cam], width=self.image_size,
+                                       height=self.image_size)
+            self.frames_rendered += 1
+        return out
+
+    def _sample(self) -> None:
+        """Called by the stepper where robosuite's camera observables would render."""
+        self._frames = self._render_raw()
+
+    def images(self) -> dict[str, np.ndarray]:
+        """Upright uint8 HxWx3 images, after perturbation hooks: the frames the standard loop's
+        observation holds after the last step (or of the current state after a reset)."""
+        if self.render_every_step:
+            raw = {cam: self._raw_obs[f"{CAMERAS[cam]}_image"] for cam in self.cameras}
+        elif self._frames is not None:
+            raw = self._frames
+        elif self._frames_stale:
+            raise RuntimeError("images() after a step that did not ask for them: call "
+                               "step(action, render=True) before reading images")
+        else:  # after a reset: the state is the one robosuite's forced observation update sees
+            raw = self._render_raw()
+        out = {cam: np.ascontiguousarray(img[::-1, ::-1]) for cam, img in raw.items()}
         for p, realised in self._perturbations:
             out = p.observation(out, realised, self._frame_rng)
         return out

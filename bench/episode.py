@@ -55,8 +55,12 @@ def episode_steps(env, policy, spec, init_state, perturbations=(), recorder=None
     _phase("policy", policy.reset, EpisodeInfo(spec.episode_key, spec.task_suite, spec.task_id,
                                                instruction, spec.seed, spec.init_state))
     noop = np.asarray(NOOP_ACTION)
-    for _ in range(spec.wait_steps):
-        obs, *_ = _phase("step", env.step, noop)
+    # a step is asked for images only if someone reads them after it (the recorder, or the
+    # policy at the query that follows), so the steps in between render nothing
+    query_images = bool(policy.needs_images) and spec.max_steps > 0
+    for i in range(spec.wait_steps):
+        obs, *_ = _phase("step", env.step, noop,
+                         bool(recorder) or (query_images and i == spec.wait_steps - 1))
         if recorder:
             recorder.add(_phase("render", env.images))
     plan: collections.deque = collections.deque()
@@ -70,7 +74,9 @@ def episode_steps(env, policy, spec, init_state, perturbations=(), recorder=None
             chunk = check_chunk((yield obs))
             policy_s += time.perf_counter() - tp
             plan.extend(chunk[: spec.replan_steps])
-        obs, _, done, _, _ = _phase("step", env.step, plan.popleft())
+        action = plan.popleft()
+        obs, _, done, _, _ = _phase("step", env.step, action, bool(recorder) or
+                                    (query_images and not plan and steps + 1 < spec.max_steps))
         steps += 1
         if recorder:
             recorder.add(_phase("render", env.images))

@@ -105,8 +105,8 @@ def render_sheet(suite: str, task: int, rows=None, cell: int = 128, seed: int = 
             _, info = env.reset(seed=seed, options={"init_state": init[init_state],
                                                     "perturbations": perts,
                                                     "instruction": t.language})
-            for _ in range(wait_steps):
-                env.step(NOOP_ACTION)
+            for i in range(wait_steps):
+                env.step(NOOP_ACTION, render=i == wait_steps - 1)
             return env.images()["agentview"], info["instruction"]
 
         clean, text = shot([])

@@ -7,13 +7,17 @@ The standard loop is what openpi / OpenVLA-OFT / LIBERO-Plus evaluations do: a n
 256x256 on every step. The harness runs the same episode specs through `bench.runner.run`:
 scene reuse, soft reset, render on demand. Same policy, episodes and step budget; the policy
 reads both camera images at every query, so neither side can skip rendering. Each side runs in
-its own process (peak RSS = that process); outcomes (success, steps) are compared per episode.
+its own process (peak RSS = that process); outcomes (success, steps) are compared per episode, and
+the SHA-1 of both camera images at every query is compared too, so "identical" covers the pixels
+the policy saw, not only what it did. The standard side uses robosuite's own step (Python OSC
+controller); the harness uses `bench.fast_step`, which is bit-identical to it.
 Figures are printed, never asserted: this is a benchmark, not a test.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import resource
@@ -37,8 +41,18 @@ def _vision_scripted():
         name = "vision_scripted"
         needs_images = True
 
+        def reset(self, episode):
+            self._key, self._query = (episode.episode_key if episode else ""), 0
+            return super().reset(episode)
+
         def act(self, obs):
-            self.checksum = int(obs["agentview_image"].sum()) + int(obs["wrist_image"].sum())
+            h = hashlib.sha1(obs["agentview_image"].tobytes())
+            h.update(obs["wrist_image"].tobytes())
+            log = os.environ.get("BENCH_FRAME_LOG")
+            if log:  # one file per process (workers are processes)
+                with open(os.path.join(log, f"{os.getpid()}.txt"), "a") as f:
+                    f.write(f"{self._key} {self._query} {h.hexdigest()}\n")
+            self._query += 1
             return super().act(obs)
 
     return VisionScripted
@@ -131,10 +145,28 @@ def scenarios(policy: str, steps: int, episodes: int) -> dict:
 
 def child(mode: str, scn: dict) -> dict:
     cmd = [sys.executable, __file__, "--child", mode, "--spec", json.dumps(scn)]
-    p = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
-    if p.returncode != 0:
-        raise SystemExit(f"{mode} failed:\n{p.stderr[-3000:]}")
-    return json.loads(p.stdout.strip().splitlines()[-1])
+    with tempfile.TemporaryDirectory() as log:
+        p = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT,
+                           env={**os.environ, "BENCH_FRAME_LOG": log})
+        if p.returncode != 0:
+            raise SystemExit(f"{mode} failed:\n{p.stderr[-3000:]}")
+        frames = {}
+        for f in Path(log).iterdir():
+            for line in f.read_text().splitlines():
+                key, query, digest = line.split()
+                frames[(key, int(query))] = digest
+    res = json.loads(p.stdout.strip().splitlines()[-1])
+    res["frames"] = frames
+    return res
+
+
+def same(a: dict, b: dict) -> str:
+    """'yes' when outcomes and every query's frames match, else what differs."""
+    out = "yes" if a["outcomes"] == b["outcomes"] else "NO (outcomes)"
+    if a["frames"] != b["frames"]:
+        n = sum(a["frames"].get(k) != v for k, v in b["frames"].items())
+        out += f"; NO (frames differ at {n} of {len(b['frames'])} queries)"
+    return f"{out}, {len(b['frames'])} queries" if out == "yes" else out
 
 
 def main() -> None:
@@ -166,25 +198,26 @@ def main() -> None:
             n = len(one["outcomes"])
             table.append((name, f"--workers 1: {3600 * n / one['wall_s']:.0f} ep/h",
                           f"--workers 2: {3600 * n / two['wall_s']:.0f} ep/h",
-                          one["wall_s"] / two["wall_s"], one["outcomes"] == two["outcomes"],
+                          one["wall_s"] / two["wall_s"], same(one, two),
                           f"{one['peak_rss_mb']:.0f} / {two['peak_rss_mb']:.0f}"))
         elif name == "memory":
             h = child("harness", scn)
             table.append((name, f"{h['episodes']} episodes", f"RSS after ep 10: "
                           f"{h['rss_first']:.0f} MB, after ep {h['episodes']}: {h['rss_last']:.0f} MB",
-                          h["rss_last"] - h["rss_first"], True, f"{h['peak_rss_mb']:.0f}"))
+                          h["rss_last"] - h["rss_first"], "n/a", f"{h['peak_rss_mb']:.0f}"))
         else:
             s = child("standard", scn)
             h = child("harness", scn)
             n = len(s["outcomes"])
             table.append((name, f"standard: {3600 * n / s['wall_s']:.0f} ep/h",
                           f"harness: {3600 * n / h['wall_s']:.0f} ep/h", s["wall_s"] / h["wall_s"],
-                          s["outcomes"] == h["outcomes"],
+                          same(s, h),
                           f"{s['peak_rss_mb']:.0f} / {h['peak_rss_mb']:.0f}"))
         print(f"{name}: {table[-1]}", file=sys.stderr, flush=True)
     print(f"\npolicy={a.policy} max_steps={a.max_steps} episodes/task={a.episodes} "
           f"cpus={os.cpu_count()} renderer={os.environ.get('MUJOCO_GL', 'auto')}")
-    print("| scenario | baseline | harness | ratio (or MB growth) | identical outcomes | peak RSS MB |")
+    print("| scenario | baseline | harness | ratio (or MB growth) | identical outcomes and frames "
+          "| peak RSS MB |")
     print("|---|---|---|---|---|---|")
     for row in table:
         print(f"| {row[0]} | {row[1]} | {row[2]} | {row[3]:.2f} | {row[4]} | {row[5]} |")

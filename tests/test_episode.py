@@ -25,15 +25,17 @@ class FakeEnv:
         self.actions, self.success_at = [], success_at
 
     def reset(self, seed=None, options=None):
-        self.actions = []
+        self.actions, self.renders = [], []
         return {"instruction": options["instruction"]}, {"instruction": options["instruction"]}
 
-    def step(self, a):
+    def step(self, a, render=False):
         self.actions.append(np.array(a))
+        self.renders.append(render)
         done = self.success_at is not None and len(self.actions) >= self.success_at
         return {}, 0.0, done, False, {}
 
-    def images(self):
+    def images(self):  # the real env's contract: a step before a read must ask for images
+        assert not self.renders or self.renders[-1], "images() after a step that did not render"
         return {"agentview": np.zeros((4, 4, 3), np.uint8), "wrist": np.zeros((4, 4, 3), np.uint8)}
 
 
@@ -57,6 +59,8 @@ def test_wait_replan_and_limit():
     out = run_episode(env, pol, spec(), init_state=None)
     assert out["success"] == 0 and out["steps"] == 12
     assert len(env.actions) == 3 + 12
+    # images are asked for only on the steps a query follows: the last wait step, then every 5th
+    assert [i for i, r in enumerate(env.renders) if r] == [2, 3 + 4, 3 + 9]
     assert all((a == [0, 0, 0, 0, 0, 0, -1]).all() for a in env.actions[:3])
     assert pol.calls == 3  # at policy steps 0, 5, 10
     xs = [a[0] for a in env.actions[3:]]

@@ -202,8 +202,8 @@ def test_add_variant_builds_with_the_new_objects(fake_assets):
         assert state.size == 1 + env.model.nq + env.model.nv
         env.reset(seed=7, options={"init_state": state})
         assert np.array_equal(env.data.qpos, state[1:1 + env.model.nq])
-        for _ in range(5):
-            env.step([0, 0, 0, 0, 0, 0, -1])
+        for i in range(5):
+            env.step([0, 0, 0, 0, 0, 0, -1], render=i == 4)
         for key in NEW_OBJECTS:  # the state's free joints put the new objects on the table
             x, y, z = env.data.xpos[env.model.body(f"{key}_1_main").id]
             assert abs(x) < 0.5 and abs(y) < 0.6 and 0.85 < z < 1.3, (key, x, y, z)

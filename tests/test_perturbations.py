@@ -42,8 +42,8 @@ def rollout(env, init, perts=(), seed=0, actions=ACTIONS):
     _, info = env.reset(seed=seed, options={"init_state": init, "perturbations": list(perts)})
     first = env.images()
     qs = [env.data.qpos.copy()]
-    for a in actions:
-        env.step(a)
+    for i, a in enumerate(actions):
+        env.step(a, render=i == len(actions) - 1)
         qs.append(env.data.qpos.copy())
     return np.array(qs), first, env.images(), info["instruction"]
 
