@@ -112,12 +112,17 @@ def harness(scn: dict) -> dict:
     rss = [float(r["rss_mb"]) for r in rows]
     return {"wall_s": wall, "outcomes": {r["episode_key"]: (int(r["success"]), int(r["steps"]))
                                          for r in rows},
-            "peak_rss_mb": _peak_children(), "rss_first": rss[min(9, len(rss) - 1)],
+            "peak_rss_mb": _peak_children(), "cpu_s": _cpu_children(), "rss_first": rss[min(9, len(rss) - 1)],
             "rss_last": rss[-1], "episodes": len(rows)}
 
 
 def _peak_self() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def _cpu_children() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
 
 
 def _peak_children() -> float:
@@ -132,11 +137,18 @@ def scenarios(policy: str, steps: int, episodes: int) -> dict:
                   "sample": 10}
     return {
         "clean_openpi": {"config": {**base, "protocol": "openpi"}, "env_per": "task"},
-        "clean_fastwam": {"config": {**base, "protocol": "fastwam"}, "env_per": "task"},
+        # the scripted policy's chunk is 5 by default; the fastwam protocol replans every 10
+        # steps only if the policy returns chunks of at least 10 (as the WAMs do)
+        "clean_fastwam": {"config": {**base, "protocol": "fastwam", "policy_config": {"chunk": 10}},
+                          "env_per": "task"},
         "plus": {"config": {"policy": policy, "suite": "libero_plus", "max_steps": steps,
                             "image_size": 256, "extra": plus_extra}, "env_per": "variant"},
-        "workers": {"config": {**base, "tasks": (0, 1, 2, 3), "episodes_per_task": 2,
+        "workers": {"config": {**base, "tasks": (0, 1, 2, 3), "episodes_per_task": 3,
                                "image_size": 128}},
+        # the same sweep with the image-free scripted policy: physics-bound, so the scaling of
+        # the executor itself shows (llvmpipe's own threads do not already use the second core)
+        "workers_state": {"config": {**base, "policy": "scripted", "tasks": (0, 1, 2, 3),
+                                     "episodes_per_task": 3, "image_size": 128}},
         "memory": {"config": {**base, "tasks": (0,), "episodes_per_task": 50,
                               "seeds": (42, 43, 44, 45), "max_steps": 10, "wait_steps": 1,
                               "image_size": 64}},
@@ -166,7 +178,9 @@ def same(a: dict, b: dict) -> str:
     if a["frames"] != b["frames"]:
         n = sum(a["frames"].get(k) != v for k, v in b["frames"].items())
         out += f"; NO (frames differ at {n} of {len(b['frames'])} queries)"
-    return f"{out}, {len(b['frames'])} queries" if out == "yes" else out
+    if out != "yes":
+        return out
+    return f"yes, {len(b['frames'])} queries" if b["frames"] else "yes (the policy reads no images)"
 
 
 def main() -> None:
@@ -192,11 +206,12 @@ def main() -> None:
     all_scn = scenarios(a.policy, a.max_steps, a.episodes)
     for name in a.scenarios.split(","):
         scn = all_scn[name]
-        if name == "workers":
+        if name in ("workers", "workers_state"):
             one = child("harness", {**scn, "workers": 1})
             two = child("harness", {**scn, "workers": 2})
             n = len(one["outcomes"])
-            table.append((name, f"--workers 1: {3600 * n / one['wall_s']:.0f} ep/h",
+            table.append((name, f"--workers 1: {3600 * n / one['wall_s']:.0f} ep/h "
+                          f"({one['cpu_s'] / one['wall_s']:.2f} cores busy: llvmpipe threads)",
                           f"--workers 2: {3600 * n / two['wall_s']:.0f} ep/h",
                           one["wall_s"] / two["wall_s"], same(one, two),
                           f"{one['peak_rss_mb']:.0f} / {two['peak_rss_mb']:.0f}"))
