@@ -62,6 +62,16 @@ class FastStepper:
     """Steps one robosuite env (the LIBERO problem instance, ``OffScreenRenderEnv.env``)."""
 
     def __init__(self, env, fast: bool = True):
+        from libero.libero.envs.bddl_base_domain import BDDLBaseDomain
+        from robosuite.environments.base import MujocoEnv
+
+        # step() replays BDDLBaseDomain.step over MujocoEnv.step; a class that changes either
+        # would be silently bypassed, so it is refused instead
+        for name, owner in (("step", BDDLBaseDomain), ("_post_action", BDDLBaseDomain),
+                            ("_get_observations", MujocoEnv), ("_update_observables", MujocoEnv)):
+            if getattr(type(env), name, None) is not getattr(owner, name):
+                raise NotImplementedError(f"{type(env).__name__} overrides {name}; bench.fast_step "
+                                          f"only replays {owner.__name__}.{name}")
         self.env = env
         self.reason = unsupported_reason(env) if fast else "disabled (fast=False)"
         self._bound = None  # the controller object the caches below belong to

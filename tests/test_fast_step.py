@@ -102,3 +102,19 @@ def test_unsupported_controller_falls_back_with_a_reason(libero_env):
         assert "interpolator" in unsupported_reason(libero_env.robosuite_env)
     finally:
         c.interpolator_pos = None
+
+
+def test_a_scene_class_that_overrides_step_is_refused(libero_env):
+    """The fast step replays BDDLBaseDomain.step; a subclass that changes it must not be bypassed."""
+    from bench.fast_step import FastStepper
+
+    env = libero_env.robosuite_env
+    cls = type(env)
+    odd = type("OddStep", (cls,), {"step": lambda self, action: cls.step(self, action)})
+    env.__class__ = odd
+    try:
+        with pytest.raises(NotImplementedError, match="OddStep overrides step"):
+            FastStepper(env)
+    finally:
+        env.__class__ = cls
+    assert FastStepper(env).reason is None
