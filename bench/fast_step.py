@@ -35,6 +35,8 @@ import mujoco
 import numpy as np
 from robosuite.utils.control_utils import nullspace_torques, opspace_matrices, orientation_error
 
+_BADQPOS, _BADQVEL = mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL
+
 
 def unsupported_reason(env) -> str | None:
     """Why the fast controller path cannot be used for this robosuite env (None if it can)."""
@@ -91,8 +93,6 @@ class FastStepper:
         self._grip_weight = 0.5 * (rng[:, 1] - rng[:, 0])
         self._torque_low, self._torque_high = robot.torque_limits
         self._arm_dim = c.control_dim
-        ref = next(iter(self.env._observables))
-        self._ref_obs = ref
 
     def step(self, action, on_sample: Callable[[], None] | None = None):
         """``env.step(action)`` with LIBERO's wrapper semantics: returns (obs, reward, done, info),
@@ -110,7 +110,7 @@ class FastStepper:
         step2 = fast and m.opt.integrator != mujoco.mjtIntegrator.mjINT_RK4
         nv = m.nv
         cache = e._obs_cache
-        ref = self._ref_obs if fast else next(iter(e._observables))
+        ref = next(iter(e._observables))  # all observables sample on the same substep
         policy_step = True
         for _ in range(int(e.control_timestep / e.model_timestep)):
             mujoco.mj_forward(m, d)
@@ -119,12 +119,10 @@ class FastStepper:
             else:
                 self._control(action, m, d, nv)
             if step2:
-                w = d.warning[mujoco.mjtWarning.mjWARN_BADQPOS].number + \
-                    d.warning[mujoco.mjtWarning.mjWARN_BADQVEL].number
+                w = d.warning[_BADQPOS].number + d.warning[_BADQVEL].number
                 mujoco.mj_checkPos(m, d)
                 mujoco.mj_checkVel(m, d)
-                if d.warning[mujoco.mjtWarning.mjWARN_BADQPOS].number + \
-                        d.warning[mujoco.mjtWarning.mjWARN_BADQVEL].number != w:
+                if d.warning[_BADQPOS].number + d.warning[_BADQVEL].number != w:
                     mujoco.mj_step(m, d)  # the check reset the data: the stock step from here
                 else:
                     mujoco.mj_step2(m, d)

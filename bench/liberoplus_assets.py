@@ -351,8 +351,9 @@ def cache_root() -> Path:
     env = os.environ.get("LIBERO_BENCH_CACHE")
     if env:
         return Path(env) / "liberoplus_assets"
-    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "libero-bench" / \
-        "liberoplus_assets"
+    from bench.suites import cache_home
+
+    return cache_home() / "liberoplus_assets"
 
 
 def _missing(assets: Path, path: Path, why: str) -> BenchError:

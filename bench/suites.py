@@ -86,14 +86,18 @@ def _module_dir(name: str) -> Path:
     return Path(list(spec.submodule_search_locations)[0])
 
 
+def cache_home() -> Path:
+    """The harness's cache folder: ``$XDG_CACHE_HOME/libero-bench`` (default ``~/.cache``)."""
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "libero-bench"
+
+
 def configure_libero() -> Path:
     """Write LIBERO's config.yaml in a directory the harness owns, before LIBERO is imported.
 
     This keeps LIBERO from ever asking its first-import question on stdin, and pins its paths to
     the installed package and its asset wheels (nothing is downloaded).
     """
-    cfg_dir = Path(os.environ.get("LIBERO_CONFIG_PATH") or
-                   Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "libero-bench")
+    cfg_dir = Path(os.environ.get("LIBERO_CONFIG_PATH") or cache_home())
     cfg = cfg_dir / "config.yaml"
     os.environ["LIBERO_CONFIG_PATH"] = str(cfg_dir)
     if not cfg.is_file():

@@ -24,7 +24,9 @@ PARK_REGION = "bench_distractor_{i}_region"
 
 
 def cache_dir() -> Path:
-    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "libero-bench" / "bddl"
+    from bench.suites import cache_home
+
+    return cache_home() / "bddl"
 
 
 def _section(text: str, key: str) -> tuple[int, int]:
