@@ -11,6 +11,9 @@ its own process (peak RSS = that process); outcomes (success, steps) are compare
 the SHA-1 of both camera images at every query is compared too, so "identical" covers the pixels
 the policy saw, not only what it did. The standard side uses robosuite's own step (Python OSC
 controller); the harness uses `bench.fast_step`, which is bit-identical to it.
+The `workers` scenario compares `--workers 1` with `--workers 2` as the executor runs them, then
+again with one render thread per process on both sides (llvmpipe's threads otherwise let a lone
+worker use part of the second core).
 Figures are printed, never asserted: this is a benchmark, not a test.
 """
 
@@ -112,8 +115,29 @@ def harness(scn: dict) -> dict:
     rss = [float(r["rss_mb"]) for r in rows]
     return {"wall_s": wall, "outcomes": {r["episode_key"]: (int(r["success"]), int(r["steps"]))
                                          for r in rows},
-            "peak_rss_mb": _peak_children(), "cpu_s": _cpu_children(), "rss_first": rss[min(9, len(rss) - 1)],
+            "peak_rss_mb": _peak_children(), "cpu_s": _cpu_children(),
+            "episode_s": sum(float(r["wall_s"]) for r in rows),
+            "rss_first": rss[min(9, len(rss) - 1)],
             "rss_last": rss[-1], "episodes": len(rows)}
+
+
+def _scaling_row(name: str, one: dict, two: dict) -> tuple:
+    n = len(one["outcomes"])
+    return (name, f"--workers 1: {3600 * n / one['wall_s']:.0f} ep/h "
+            f"({one['cpu_s'] / one['wall_s']:.2f} cores busy; "
+            f"{_in_episodes(one, 1)} of the wall in episodes)",
+            f"--workers 2: {3600 * n / two['wall_s']:.0f} ep/h "
+            f"({two['cpu_s'] / two['wall_s']:.2f} cores busy; "
+            f"{_in_episodes(two, 2)} of the workers' wall in episodes)",
+            one["wall_s"] / two["wall_s"], same(one, two),
+            f"{one['peak_rss_mb']:.0f} / {two['peak_rss_mb']:.0f}")
+
+
+def _in_episodes(res: dict, workers: int) -> str:
+    """The share of the workers' wall time spent inside episodes (a row's ``wall_s``: reset to
+    last step). The rest is process start-up, scene builds, hand-offs, and the tail where one
+    worker idles while the other finishes its last episode."""
+    return f"{100 * res['episode_s'] / (workers * res['wall_s']):.0f}%"
 
 
 def _peak_self() -> float:
@@ -143,23 +167,27 @@ def scenarios(policy: str, steps: int, episodes: int) -> dict:
                           "env_per": "task"},
         "plus": {"config": {"policy": policy, "suite": "libero_plus", "max_steps": steps,
                             "image_size": 256, "extra": plus_extra}, "env_per": "variant"},
-        "workers": {"config": {**base, "tasks": (0, 1, 2, 3), "episodes_per_task": 3,
+        # sized like a (short) sweep: each worker's start-up (spawn, imports, building each of
+        # its scenes once) and the last episode's tail are per-run costs that a 20,000-episode
+        # sweep amortises; at 3 episodes per task they took 20% of the two workers' wall time,
+        # at 6 per task 8%
+        "workers": {"config": {**base, "tasks": (0, 1, 2, 3), "episodes_per_task": 6,
                                "image_size": 128}},
         # the same sweep with the image-free scripted policy: physics-bound, so the scaling of
         # the executor itself shows (llvmpipe's own threads do not already use the second core)
         "workers_state": {"config": {**base, "policy": "scripted", "tasks": (0, 1, 2, 3),
-                                     "episodes_per_task": 3, "image_size": 128}},
+                                     "episodes_per_task": 6, "image_size": 128}},
         "memory": {"config": {**base, "tasks": (0,), "episodes_per_task": 50,
                               "seeds": (42, 43, 44, 45), "max_steps": 10, "wait_steps": 1,
                               "image_size": 64}},
     }
 
 
-def child(mode: str, scn: dict) -> dict:
+def child(mode: str, scn: dict, env: dict | None = None) -> dict:
     cmd = [sys.executable, __file__, "--child", mode, "--spec", json.dumps(scn)]
     with tempfile.TemporaryDirectory() as log:
         p = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT,
-                           env={**os.environ, "BENCH_FRAME_LOG": log})
+                           env={**os.environ, **(env or {}), "BENCH_FRAME_LOG": log})
         if p.returncode != 0:
             raise SystemExit(f"{mode} failed:\n{p.stderr[-3000:]}")
         frames = {}
@@ -209,12 +237,16 @@ def main() -> None:
         if name in ("workers", "workers_state"):
             one = child("harness", {**scn, "workers": 1})
             two = child("harness", {**scn, "workers": 2})
-            n = len(one["outcomes"])
-            table.append((name, f"--workers 1: {3600 * n / one['wall_s']:.0f} ep/h "
-                          f"({one['cpu_s'] / one['wall_s']:.2f} cores busy: llvmpipe threads)",
-                          f"--workers 2: {3600 * n / two['wall_s']:.0f} ep/h",
-                          one["wall_s"] / two["wall_s"], same(one, two),
-                          f"{one['peak_rss_mb']:.0f} / {two['peak_rss_mb']:.0f}"))
+            table.append(_scaling_row(name, one, two))
+            if name == "workers" and "LP_NUM_THREADS" not in os.environ:
+                # With one worker llvmpipe rasterizes on threads that already keep part of the
+                # second core busy, which caps the row above at about 2 / (cores busy). Here
+                # every process renders on its own thread only (LP_NUM_THREADS=0 on both
+                # sides), so only the number of workers differs: the executor's own scaling.
+                lp0 = {"LP_NUM_THREADS": "0"}
+                table.append(_scaling_row("workers, one render thread per process",
+                                          child("harness", {**scn, "workers": 1}, lp0),
+                                          child("harness", {**scn, "workers": 2}, lp0)))
         elif name == "memory":
             h = child("harness", scn)
             table.append((name, f"{h['episodes']} episodes", f"RSS after ep 10: "
