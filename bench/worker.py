@@ -127,7 +127,7 @@ class Worker:
         row = base_row(spec)
         row.update(attempt=attempt, protocol=self.protocol, worker=self.wid)
         st = {"spec": spec, "row": row, "slot": slot, "t0": time.perf_counter(), "gen": None,
-              "obs": None, "recorder": None, "scene": None}
+              "obs": None, "recorder": None, "scene": None, "policy_s": 0.0}
         try:
             perts = self.perturbations(spec)
             st["scene"] = self.scene_for(spec, perts)
@@ -156,7 +156,9 @@ class Worker:
         except StopIteration as stop:
             st["obs"] = None
             out = stop.value
-            st["row"].update(out, status="ok", error="")
+            # the episode loop times yield -> send, which in lockstep also holds the other
+            # envs' steps; the worker's own timing of the calls that answered it is exact
+            st["row"].update(out, status="ok", error="", policy_s=round(st["policy_s"], 3))
             if st["recorder"]:
                 st["recorder"].close(bool(out["success"]))
             self.finish(st)
@@ -195,9 +197,17 @@ class Worker:
                 break
             try:
                 if len(pending) == 1 or not self.policy.batched:
-                    chunks = [_phase("policy", self.policy.act, st["obs"]) for st in pending]
+                    chunks = []
+                    for st in pending:
+                        tp = time.perf_counter()
+                        chunks.append(_phase("policy", self.policy.act, st["obs"]))
+                        st["policy_s"] += time.perf_counter() - tp
                 else:
+                    tp = time.perf_counter()
                     chunks = _phase("policy", self.policy.act_batch, [st["obs"] for st in pending])
+                    dt = time.perf_counter() - tp
+                    for st in pending:  # each waited for the whole batched call
+                        st["policy_s"] += dt
                     if len(chunks) != len(pending):
                         raise EpisodeError("policy", f"act_batch returned {len(chunks)} chunks "
                                            f"for {len(pending)} observations")

@@ -116,7 +116,7 @@ def test_video_one_mp4_per_episode_named_by_outcome(tmp_path):
 
 def test_envs_per_worker_steps_in_lockstep_with_one_batched_call(tmp_path):
     """K envs per worker: one act_batch per round for all K, same rows and images as K = 1."""
-    out = {}
+    out, policy_s = {}, {}
     for k in (1, 2):
         log = tmp_path / f"log{k}.jsonl"
         d = tmp_path / f"k{k}"
@@ -126,7 +126,11 @@ def test_envs_per_worker_steps_in_lockstep_with_one_batched_call(tmp_path):
                   check=True)
         calls = [json.loads(x) for x in log.read_text().splitlines()] if log.exists() else []
         out[k] = ({r["scene_key"]: (r["success"], r["steps"]) for r in rows(d)}, calls)
+        policy_s[k] = [float(r["policy_s"]) for r in rows(d)]
     assert out[1][0] == out[2][0] and len(out[2][0]) == 2
+    # an episode's policy_s is the time of the calls that answered it, not the other env's
+    # build and steps between its query and its answer (the lockstep loop's yield -> send)
+    assert all(0 <= t <= sum(c["s"] for c in out[2][1]) + 0.005 for t in policy_s[2])
     assert out[1][1] == []  # one env per worker: plain act(), no batch
     assert [c["n"] for c in out[2][1]] == [2, 2]  # 6 steps, replan 5: two rounds of two
     first = {}

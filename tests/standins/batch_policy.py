@@ -1,6 +1,7 @@
 """A tiny batch-capable stand-in (tests only): stateless, reads both images, logs its batches."""
 
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -23,8 +24,11 @@ class BatchStandIn(Policy):
         return a
 
     def act_batch(self, observations):
+        t0 = time.perf_counter()
+        images = {o["episode_key"]: int(o["agentview_image"].astype(np.int64).sum())
+                  for o in observations}
+        chunks = [self.act(o) for o in observations]
         with open(self.log, "a") as f:
-            f.write(json.dumps({"n": len(observations), "images": {
-                o["episode_key"]: int(o["agentview_image"].astype(np.int64).sum())
-                for o in observations}}) + "\n")
-        return [self.act(o) for o in observations]
+            f.write(json.dumps({"n": len(observations), "images": images,
+                                "s": time.perf_counter() - t0}) + "\n")
+        return chunks
