@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import subprocess
 import sys
 import tempfile
@@ -91,32 +90,13 @@ class BatchStandInModel(Policy):
         return {**super().metadata(), "device": self.device}
 
 
-def harness(scn: dict) -> dict:
-    from bench.plan import RunConfig
-    from bench.results import read_rows
-    from bench.runner import ExecOptions, run
-
-    cfg = RunConfig(**scn["config"])
-    with tempfile.TemporaryDirectory() as d:
-        t0 = time.perf_counter()
-        run(cfg, ExecOptions(out=d, workers=scn["workers"], envs_per_worker=scn["k"], quiet=True))
-        wall = time.perf_counter() - t0
-        rows = read_rows(Path(d) / "episodes.csv")
-    bad = [r for r in rows if r["status"] != "ok"]
-    if bad:
-        raise SystemExit(f"harness errors: {bad[0]['error']}")
-    return {"wall_s": wall, "peak_rss_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-            / 1024, "outcomes": {r["episode_key"]: [int(r["success"]), int(r["steps"])]
-                                 for r in rows}}
-
-
 def child(scn: dict) -> dict:
     cmd = [sys.executable, __file__, "--child", json.dumps(scn)]
     with tempfile.TemporaryDirectory() as log:
         p = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT,
                            env={**os.environ, "BENCH_BATCH_LOG": log})
         if p.returncode != 0:
-            raise SystemExit(f"K={scn['k']} failed:\n{p.stderr[-3000:]}")
+            raise SystemExit(f"K={scn['envs_per_worker']} failed:\n{p.stderr[-3000:]}")
         calls = [line.split() for f in Path(log).iterdir() for line in f.read_text().splitlines()]
     res = json.loads(p.stdout.strip().splitlines()[-1])
     res["calls"] = len(calls)
@@ -140,9 +120,13 @@ def main() -> None:
     ap.add_argument("--child")
     a = ap.parse_args()
     if a.child:
+        from benchmarks.throughput import harness  # the same run() and row checks
+
         scn = json.loads(a.child)
         scn["config"]["tasks"] = tuple(scn["config"]["tasks"])
-        print(json.dumps(harness(scn)))
+        res = harness(scn)
+        res["outcomes"] = {key: list(v) for key, v in res["outcomes"].items()}
+        print(json.dumps(res))
         return
     try:
         ks = [int(k) for k in a.ks.split(",")]
@@ -156,7 +140,7 @@ def main() -> None:
               "policy_config": {"call_ms": a.call_ms, "item_ms": a.item_ms, "device": a.device}}
     results = {}
     for k in ks:
-        results[k] = child({"config": config, "workers": a.workers, "k": k})
+        results[k] = child({"config": config, "workers": a.workers, "envs_per_worker": k})
         r = results[k]
         print(f"K={k}: {3600 * a.episodes / r['wall_s']:.0f} ep/h, {r['calls']} calls",
               file=sys.stderr, flush=True)
