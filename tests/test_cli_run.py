@@ -129,8 +129,10 @@ def test_envs_per_worker_steps_in_lockstep_with_one_batched_call(tmp_path):
         policy_s[k] = [float(r["policy_s"]) for r in rows(d)]
     assert out[1][0] == out[2][0] and len(out[2][0]) == 2
     # an episode's policy_s is the time of the calls that answered it, not the other env's
-    # build and steps between its query and its answer (the lockstep loop's yield -> send)
-    assert all(0 <= t <= sum(c["s"] for c in out[2][1]) + 0.005 for t in policy_s[2])
+    # build and steps between its query and its answer (the lockstep loop's yield -> send,
+    # which for the first env holds the second's scene build, over a second); the slack is
+    # for a busy machine descheduling the worker mid-call
+    assert all(0 <= t <= sum(c["s"] for c in out[2][1]) + 0.25 for t in policy_s[2])
     assert out[1][1] == []  # one env per worker: plain act(), no batch
     assert [c["n"] for c in out[2][1]] == [2, 2]  # 6 steps, replan 5: two rounds of two
     first = {}
