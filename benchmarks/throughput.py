@@ -11,9 +11,11 @@ its own process (peak RSS = that process); outcomes (success, steps) are compare
 the SHA-1 of both camera images at every query is compared too, so "identical" covers the pixels
 the policy saw, not only what it did. The standard side uses robosuite's own step (Python OSC
 controller); the harness uses `bench.fast_step`, which is bit-identical to it.
-The `workers` scenario compares `--workers 1` with `--workers 2` as the executor runs them, then
-again with one render thread per process on both sides (llvmpipe's threads otherwise let a lone
-worker use part of the second core).
+The `workers` scenario compares `--workers 1` with `--workers 2` as the executor runs them, each
+twice, in the order 1, 2, 2, 1 (this VM's speed drifts by 10-20% over minutes; the order cancels
+a steady drift). `workers_one_thread` does the same with one render thread per process on both
+sides (llvmpipe's threads otherwise let a lone worker use part of the second core), and
+`workers_state` with an image-free policy.
 Figures are printed, never asserted: this is a benchmark, not a test.
 """
 
@@ -121,16 +123,25 @@ def harness(scn: dict) -> dict:
             "rss_last": rss[-1], "episodes": len(rows)}
 
 
-def _scaling_row(name: str, one: dict, two: dict) -> tuple:
-    n = len(one["outcomes"])
-    return (name, f"--workers 1: {3600 * n / one['wall_s']:.0f} ep/h "
-            f"({one['cpu_s'] / one['wall_s']:.2f} cores busy; "
-            f"{_in_episodes(one, 1)} of the wall in episodes)",
-            f"--workers 2: {3600 * n / two['wall_s']:.0f} ep/h "
-            f"({two['cpu_s'] / two['wall_s']:.2f} cores busy; "
-            f"{_in_episodes(two, 2)} of the workers' wall in episodes)",
-            one["wall_s"] / two["wall_s"], same(one, two),
-            f"{one['peak_rss_mb']:.0f} / {two['peak_rss_mb']:.0f}")
+def _scaling_row(name: str, ones: list[dict], twos: list[dict]) -> tuple:
+    """One row from repeated runs of each side, which ran in the order 1, 2, 2, 1: VM speed drifts
+    over minutes, and this order cancels a steady drift. Rates come from the runs' summed walls."""
+
+    def side(runs: list[dict], workers: int, where: str) -> str:
+        n = sum(len(r["outcomes"]) for r in runs)
+        wall = sum(r["wall_s"] for r in runs)
+        each = ", ".join(f"{3600 * len(r['outcomes']) / r['wall_s']:.0f}" for r in runs)
+        cpu = sum(r["cpu_s"] for r in runs)
+        share = sum(r["episode_s"] for r in runs) / (workers * wall)
+        return (f"--workers {workers}: {3600 * n / wall:.0f} ep/h (runs: {each}; "
+                f"{cpu / wall:.2f} cores busy; {100 * share:.0f}% of {where} wall in episodes)")
+
+    ratio = sum(r["wall_s"] for r in ones) / sum(r["wall_s"] for r in twos)
+    first = ones[0]
+    verdicts = {same(first, r) for r in ones[1:] + twos}
+    return (name, side(ones, 1, "the worker's"), side(twos, 2, "the workers'"), ratio,
+            "; ".join(sorted(verdicts)),
+            f"{max(r['peak_rss_mb'] for r in ones):.0f} / {max(r['peak_rss_mb'] for r in twos):.0f}")
 
 
 def _in_episodes(res: dict, workers: int) -> str:
@@ -177,6 +188,12 @@ def scenarios(policy: str, steps: int, episodes: int) -> dict:
         # the executor itself shows (llvmpipe's own threads do not already use the second core)
         "workers_state": {"config": {**base, "policy": "scripted", "tasks": (0, 1, 2, 3),
                                      "episodes_per_task": 6, "image_size": 128}},
+        # the `workers` sweep with one render thread per process on both sides (LP_NUM_THREADS=0):
+        # with one worker llvmpipe rasterizes on threads that already keep part of the second
+        # core busy, which caps `workers` near 2 / (cores busy); here only the number of workers
+        # differs, so this is the executor's own scaling
+        "workers_one_thread": {"config": {**base, "tasks": (0, 1, 2, 3), "episodes_per_task": 6,
+                                          "image_size": 128}},
         "memory": {"config": {**base, "tasks": (0,), "episodes_per_task": 50,
                               "seeds": (42, 43, 44, 45), "max_steps": 10, "wait_steps": 1,
                               "image_size": 64}},
@@ -234,19 +251,16 @@ def main() -> None:
     all_scn = scenarios(a.policy, a.max_steps, a.episodes)
     for name in a.scenarios.split(","):
         scn = all_scn[name]
-        if name in ("workers", "workers_state"):
-            one = child("harness", {**scn, "workers": 1})
-            two = child("harness", {**scn, "workers": 2})
-            table.append(_scaling_row(name, one, two))
-            if name == "workers" and "LP_NUM_THREADS" not in os.environ:
-                # With one worker llvmpipe rasterizes on threads that already keep part of the
-                # second core busy, which caps the row above at about 2 / (cores busy). Here
-                # every process renders on its own thread only (LP_NUM_THREADS=0 on both
-                # sides), so only the number of workers differs: the executor's own scaling.
-                lp0 = {"LP_NUM_THREADS": "0"}
-                table.append(_scaling_row("workers, one render thread per process",
-                                          child("harness", {**scn, "workers": 1}, lp0),
-                                          child("harness", {**scn, "workers": 2}, lp0)))
+        if name in ("workers", "workers_state", "workers_one_thread"):
+            # ABBA: 1, 2, 2, 1 workers, so that a drift in the VM's speed over the minutes this
+            # takes does not favour either side
+            env = {"LP_NUM_THREADS": "0"} if name == "workers_one_thread" else None
+            runs: dict[int, list] = {1: [], 2: []}
+            for w in (1, 2, 2, 1):
+                runs[w].append(child("harness", {**scn, "workers": w}, env))
+                print(f"  {name} --workers {w}: {3600 * len(runs[w][-1]['outcomes']) / runs[w][-1]['wall_s']:.0f} ep/h",
+                      file=sys.stderr, flush=True)
+            table.append(_scaling_row(name, runs[1], runs[2]))
         elif name == "memory":
             h = child("harness", scn)
             table.append((name, f"{h['episodes']} episodes", f"RSS after ep 10: "
