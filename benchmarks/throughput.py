@@ -141,7 +141,8 @@ def _scaling_row(name: str, ones: list[dict], twos: list[dict]) -> tuple:
     verdicts = {same(first, r) for r in ones[1:] + twos}
     return (name, side(ones, 1, "the worker's"), side(twos, 2, "the workers'"), ratio,
             "; ".join(sorted(verdicts)),
-            f"{max(r['peak_rss_mb'] for r in ones):.0f} / {max(r['peak_rss_mb'] for r in twos):.0f}")
+            f"{max(r['peak_rss_mb'] for r in ones):.0f} / "
+            f"{max(r['peak_rss_mb'] for r in twos):.0f}")
 
 
 def _in_episodes(res: dict, workers: int) -> str:
@@ -164,7 +165,7 @@ def _peak_children() -> float:
     return resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
 
 
-def scenarios(policy: str, steps: int, episodes: int) -> dict:
+def scenarios(policy: str, steps: int, episodes: int, sweep: int = 6) -> dict:
     steps = steps or None  # 0: the protocol's own step limits
     base = {"policy": policy, "suite": "libero_spatial", "tasks": (0, 1),
             "episodes_per_task": episodes, "max_steps": steps, "image_size": 256}
@@ -182,18 +183,18 @@ def scenarios(policy: str, steps: int, episodes: int) -> dict:
         # its scenes once) and the last episode's tail are per-run costs that a 20,000-episode
         # sweep amortises; at 3 episodes per task they took 20% of the two workers' wall time,
         # at 6 per task 8%
-        "workers": {"config": {**base, "tasks": (0, 1, 2, 3), "episodes_per_task": 6,
+        "workers": {"config": {**base, "tasks": (0, 1, 2, 3), "episodes_per_task": sweep,
                                "image_size": 128}},
         # the same sweep with the image-free scripted policy: physics-bound, so the scaling of
         # the executor itself shows (llvmpipe's own threads do not already use the second core)
         "workers_state": {"config": {**base, "policy": "scripted", "tasks": (0, 1, 2, 3),
-                                     "episodes_per_task": 6, "image_size": 128}},
+                                     "episodes_per_task": sweep, "image_size": 128}},
         # the `workers` sweep with one render thread per process on both sides (LP_NUM_THREADS=0):
         # with one worker llvmpipe rasterizes on threads that already keep part of the second
         # core busy, which caps `workers` near 2 / (cores busy); here only the number of workers
         # differs, so this is the executor's own scaling
-        "workers_one_thread": {"config": {**base, "tasks": (0, 1, 2, 3), "episodes_per_task": 6,
-                                          "image_size": 128}},
+        "workers_one_thread": {"config": {**base, "tasks": (0, 1, 2, 3),
+                                          "episodes_per_task": sweep, "image_size": 128}},
         "memory": {"config": {**base, "tasks": (0,), "episodes_per_task": 50,
                               "seeds": (42, 43, 44, 45), "max_steps": 10, "wait_steps": 1,
                               "image_size": 64}},
@@ -235,6 +236,9 @@ def main() -> None:
                     help="must read both images at each query")
     ap.add_argument("--max-steps", type=int, default=0, help="0: the protocol's limits")
     ap.add_argument("--episodes", type=int, default=3, help="per task")
+    ap.add_argument("--scaling-episodes", type=int, default=6,
+                    help="per task (4 tasks) in the workers* scenarios; longer sweeps amortise "
+                         "each worker's start-up and the last episode's tail")
     ap.add_argument("--child")
     ap.add_argument("--spec")
     a = ap.parse_args()
@@ -248,7 +252,7 @@ def main() -> None:
         print(json.dumps(res))
         return
     table = []
-    all_scn = scenarios(a.policy, a.max_steps, a.episodes)
+    all_scn = scenarios(a.policy, a.max_steps, a.episodes, a.scaling_episodes)
     for name in a.scenarios.split(","):
         scn = all_scn[name]
         if name in ("workers", "workers_state", "workers_one_thread"):
@@ -257,8 +261,9 @@ def main() -> None:
             env = {"LP_NUM_THREADS": "0"} if name == "workers_one_thread" else None
             runs: dict[int, list] = {1: [], 2: []}
             for w in (1, 2, 2, 1):
-                runs[w].append(child("harness", {**scn, "workers": w}, env))
-                print(f"  {name} --workers {w}: {3600 * len(runs[w][-1]['outcomes']) / runs[w][-1]['wall_s']:.0f} ep/h",
+                r = child("harness", {**scn, "workers": w}, env)
+                runs[w].append(r)
+                print(f"  {name} --workers {w}: {3600 * len(r['outcomes']) / r['wall_s']:.0f} ep/h",
                       file=sys.stderr, flush=True)
             table.append(_scaling_row(name, runs[1], runs[2]))
         elif name == "memory":
