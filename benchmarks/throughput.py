@@ -132,6 +132,8 @@ def _scaling_row(name: str, ones: list[dict], twos: list[dict]) -> tuple:
         wall = sum(r["wall_s"] for r in runs)
         each = ", ".join(f"{3600 * len(r['outcomes']) / r['wall_s']:.0f}" for r in runs)
         cpu = sum(r["cpu_s"] for r in runs)
+        # a row's wall_s runs from reset to the last step; the rest of the workers' wall is
+        # start-up, scene builds, hand-offs and the tail where one worker waits for the other
         share = sum(r["episode_s"] for r in runs) / (workers * wall)
         return (f"--workers {workers}: {3600 * n / wall:.0f} ep/h (runs: {each}; "
                 f"{cpu / wall:.2f} cores busy; {100 * share:.0f}% of {where} wall in episodes)")
@@ -143,13 +145,6 @@ def _scaling_row(name: str, ones: list[dict], twos: list[dict]) -> tuple:
             "; ".join(sorted(verdicts)),
             f"{max(r['peak_rss_mb'] for r in ones):.0f} / "
             f"{max(r['peak_rss_mb'] for r in twos):.0f}")
-
-
-def _in_episodes(res: dict, workers: int) -> str:
-    """The share of the workers' wall time spent inside episodes (a row's ``wall_s``: reset to
-    last step). The rest is process start-up, scene builds, hand-offs, and the tail where one
-    worker idles while the other finishes its last episode."""
-    return f"{100 * res['episode_s'] / (workers * res['wall_s']):.0f}%"
 
 
 def _peak_self() -> float:
@@ -253,6 +248,9 @@ def main() -> None:
         return
     table = []
     all_scn = scenarios(a.policy, a.max_steps, a.episodes, a.scaling_episodes)
+    unknown = [n for n in a.scenarios.split(",") if n not in all_scn]
+    if unknown:
+        raise SystemExit(f"unknown scenario {unknown[0]!r}; choose from {', '.join(all_scn)}")
     for name in a.scenarios.split(","):
         scn = all_scn[name]
         if name in ("workers", "workers_state", "workers_one_thread"):
