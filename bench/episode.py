@@ -45,7 +45,8 @@ def episode_steps(env, policy, spec, init_state, perturbations=(), recorder=None
     """Yields an observation whenever an action chunk is needed and expects it via ``send``.
 
     Returns (StopIteration.value) the outcome dict. ``policy`` is only used for ``reset`` and
-    ``needs_images``; the caller evaluates it, alone or batched with other envs.
+    ``needs_images``; the caller evaluates it, alone or batched with other envs, and so the
+    caller times it (``policy_s``): in lockstep, yield -> send also holds the other envs' steps.
     """
     t0 = time.perf_counter()
     obs, info = _phase("reset", env.reset, spec.seed,
@@ -64,15 +65,13 @@ def episode_steps(env, policy, spec, init_state, perturbations=(), recorder=None
         if recorder:
             recorder.add(_phase("render", env.images))
     plan: collections.deque = collections.deque()
-    policy_s, steps, success = 0.0, 0, False
+    steps, success = 0, False
     while steps < spec.max_steps:
         if not plan:
             if policy.needs_images:
                 obs.update({f"{k}_image": v for k, v in _phase("render", env.images).items()})
             obs["episode_key"] = spec.episode_key
-            tp = time.perf_counter()
             chunk = check_chunk((yield obs))
-            policy_s += time.perf_counter() - tp
             plan.extend(chunk[: spec.replan_steps])
         action = plan.popleft()
         obs, _, done, _, _ = _phase("step", env.step, action, bool(recorder) or
@@ -84,14 +83,18 @@ def episode_steps(env, policy, spec, init_state, perturbations=(), recorder=None
             success = True
             break
     return {"success": int(success), "steps": steps, "instruction": instruction,
-            "wall_s": round(time.perf_counter() - t0, 3), "policy_s": round(policy_s, 3)}
+            "wall_s": round(time.perf_counter() - t0, 3)}
 
 
 def run_episode(env, policy, spec, init_state, perturbations=(), recorder=None) -> dict:
     gen = episode_steps(env, policy, spec, init_state, perturbations, recorder)
+    policy_s = 0.0
     try:
         obs = next(gen)
         while True:
-            obs = gen.send(_phase("policy", policy.act, obs))
+            tp = time.perf_counter()
+            chunk = _phase("policy", policy.act, obs)
+            policy_s += time.perf_counter() - tp
+            obs = gen.send(chunk)
     except StopIteration as stop:
-        return stop.value
+        return {**stop.value, "policy_s": round(policy_s, 3)}

@@ -156,8 +156,7 @@ class Worker:
         except StopIteration as stop:
             st["obs"] = None
             out = stop.value
-            # the episode loop times yield -> send, which in lockstep also holds the other
-            # envs' steps; the worker's own timing of the calls that answered it is exact
+            # policy_s: the worker's timing of the calls that answered this episode
             st["row"].update(out, status="ok", error="", policy_s=round(st["policy_s"], 3))
             if st["recorder"]:
                 st["recorder"].close(bool(out["success"]))
