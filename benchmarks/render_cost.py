@@ -41,11 +41,11 @@ def main() -> None:
     init = load_init_states(t.init_states_file)
     print(f"{a.suite} task {a.task}, renderer {backend}, "
           f"LP_NUM_THREADS={os.environ.get('LP_NUM_THREADS', 'unset')}, cpus={os.cpu_count()}")
-    for size in (int(s) for s in a.sizes.split(",")):
+    for i, size in enumerate(int(s) for s in a.sizes.split(",")):
         env = LiberoEnv(t.bddl_file, image_size=size)
         env.reset(seed=0, options={"init_state": init[0]})
         env._render_raw()  # warm (and creates the render context)
-        if size == int(a.sizes.split(",")[0]):
+        if i == 0:  # the scene is the same at every size
             m = env.sim.model._model
             rc = env.sim._render_context_offscreen
             shown = [g for g in range(m.ngeom) if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH
