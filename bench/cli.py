@@ -75,7 +75,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "libero_10 (libero_long), libero_90, libero_plus, libero_plus_sweep")
     r.add_argument("--seeds", type=int, default=1, help="number of seeds (42, 43, ...)")
     r.add_argument("--seed-list", help="explicit seeds, e.g. 42,43 (overrides --seeds)")
-    r.add_argument("--tasks", help="task ids, e.g. 0,3 or 0-4")
+    r.add_argument("--tasks", help="task ids, e.g. 0,3 or 0-4 (libero_plus and "
+                   "libero_plus_sweep: the base LIBERO tasks, 0-9 in each suite)")
     r.add_argument("--episodes-per-task", type=int, default=50)
     r.add_argument("--protocol", help="openpi or fastwam (default: the policy's own)")
     r.add_argument("--max-steps", type=int)

@@ -135,10 +135,21 @@ def _classification(path) -> dict[tuple[str, str], int | None]:
                          f"({type(e).__name__}); pass that file or drop the flag") from None
 
 
-def select(extra: dict) -> list[dict]:
-    """The official variants after --task-suites / --dimensions / --difficulty / --sample / --limit."""
+def select(extra: dict, tasks=None) -> list[dict]:
+    """The official variants after --task-suites / --tasks / --dimensions / --difficulty /
+    --sample / --limit. ``tasks``: base LIBERO task ids (0-9 within each suite); a variant is
+    kept when its base task has one of them."""
     suites = tuple(extra["task_suites"].split(",")) if extra.get("task_suites") else PLUS_SUITES
     vs = variants(suites)
+    if tasks is not None:
+        from bench.suites import suite_tasks
+
+        ids = {s: {t.name: t.task_id for t in suite_tasks(s)} for s in suites}
+        bad = sorted({i for i in tasks if not any(i in m.values() for m in ids.values())})
+        if bad:
+            top = max(max(m.values()) for m in ids.values())
+            raise BenchError(f"--tasks {bad} out of range for LIBERO-Plus base tasks (0..{top})")
+        vs = [v for v in vs if ids[v["task_suite"]][v["base"]] in set(tasks)]
     if extra.get("classification"):
         diff = _classification(extra["classification"])
         for v in vs:
@@ -238,7 +249,7 @@ def plan(cfg) -> list:
     base = {s: {t.name: t for t in suite_tasks(s)} for s in PLUS_SUITES}
     root = data_root() / "bddl_files"
     specs = []
-    for v in select(extra):
+    for v in select(extra, cfg.tasks):
         suite, t = v["task_suite"], base[v["task_suite"]][v["base"]]
         max_steps, wait, replan = cfg.resolved_protocol(suite)
         level = v.get("difficulty") or 3
@@ -298,6 +309,9 @@ def sweep_plan(cfg) -> list:
     for suite in suites:
         tasks = suite_tasks(suite)
         ids = range(len(tasks)) if cfg.tasks is None else cfg.tasks
+        bad = [i for i in ids if not 0 <= i < len(tasks)]
+        if bad:
+            raise BenchError(f"--tasks {bad} out of range for {suite} (0..{len(tasks) - 1})")
         max_steps, wait, replan = cfg.resolved_protocol(suite)
         for tid in ids:
             t = tasks[tid]

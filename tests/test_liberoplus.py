@@ -120,3 +120,31 @@ def test_variant_realisation():
     # In-place variants reuse the base scene: few scenes for many episodes.
     inplace = [s for s in specs if s.dimension in ("camera", "robot", "noise", "language")]
     assert len({s.scene for s in inplace}) == 40
+
+
+def test_tasks_selects_base_tasks_before_the_sample(tmp_path):
+    from bench.suites import suite_tasks
+
+    names = {s: {t.task_id: t.name for t in suite_tasks(s)} for s in lp.PLUS_SUITES}
+    vs = lp.select({"task_suites": "libero_spatial,libero_goal"}, tasks=(0, 3))
+    assert vs and {v["base"] for v in vs} == {names[s][i] for s in ("libero_spatial", "libero_goal")
+                                               for i in (0, 3)}
+    everything = lp.select({"task_suites": "libero_spatial,libero_goal"})
+    assert len(vs) == sum(v["base"] in {names[v["task_suite"]][0], names[v["task_suite"]][3]}
+                          for v in everything)
+    # the sample is drawn from task 0's variants, so every dimension keeps a share of them
+    sample = lp.select({"task_suites": "libero_spatial", "sample": 20}, tasks=(0,))
+    assert len(sample) == 20 and {v["base"] for v in sample} == {names["libero_spatial"][0]}
+    assert len({v["dimension"] for v in sample}) == 7
+    specs = plan(RunConfig(policy="noop", suite="libero_plus", tasks=(2,),
+                           extra={"task_suites": "libero_object", "dimensions": "camera"}))
+    assert specs and {s.task_id for s in specs} == {2}
+    with pytest.raises(BenchError, match=r"--tasks \[10\] out of range"):
+        lp.select({"task_suites": "libero_spatial"}, tasks=(0, 10))
+    out = tmp_path / "run"
+    for suite, msg in (("libero_plus", "--tasks [12] out of range for LIBERO-Plus base tasks"),
+                       ("libero_plus_sweep", "--tasks [12] out of range for libero_spatial")):
+        p = run_bench("run", "--policy", "noop", "--suite", suite, "--tasks", "12",
+                      "--out", str(out))
+        assert p.returncode != 0 and msg in p.stderr and "Traceback" not in p.stderr
+        assert not out.exists()
