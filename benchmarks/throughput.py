@@ -1,6 +1,7 @@
 """Throughput: the standard LIBERO evaluation loop vs this harness, side by side.
 
-    python benchmarks/throughput.py [--scenarios clean_openpi,clean_fastwam,plus,workers,memory]
+    python benchmarks/throughput.py [--scenarios clean_openpi,clean_fastwam,plus,plus_task,workers,memory]
+                                    [--abba]
 
 The standard loop is what openpi / OpenVLA-OFT / LIBERO-Plus evaluations do: a new env per task
 (per variant for LIBERO-Plus), robosuite's hard reset per episode, both cameras rendered at
@@ -16,6 +17,10 @@ twice, in the order 1, 2, 2, 1 (this VM's speed drifts by 10-20% over minutes; t
 a steady drift). `workers_one_thread` does the same with one render thread per process on both
 sides (llvmpipe's threads otherwise let a lone worker use part of the second core), and
 `workers_state` with an image-free policy.
+`plus` samples LIBERO-Plus variants across the suite's ten tasks (nearly a scene per variant,
+the worst case for scene reuse); `plus_task` samples them from one base task, as a sweep's
+worker meets them. `--abba` runs each standard-vs-harness row as standard, harness, harness,
+standard for the same reason as the workers rows.
 Figures are printed, never asserted: this is a benchmark, not a test.
 """
 
@@ -147,6 +152,15 @@ def _scaling_row(name: str, ones: list[dict], twos: list[dict]) -> tuple:
             f"{max(r['peak_rss_mb'] for r in twos):.0f}")
 
 
+def _rate(label: str, runs: list[dict]) -> str:
+    n = sum(len(r["outcomes"]) for r in runs)
+    out = f"{label}: {3600 * n / sum(r['wall_s'] for r in runs):.0f} ep/h"
+    if len(runs) > 1:
+        out += " (runs: " + ", ".join(f"{3600 * len(r['outcomes']) / r['wall_s']:.0f}"
+                                      for r in runs) + ")"
+    return out
+
+
 def _peak_self() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
@@ -172,8 +186,16 @@ def scenarios(policy: str, steps: int, episodes: int, sweep: int = 6) -> dict:
         # steps only if the policy returns chunks of at least 10 (as the WAMs do)
         "clean_fastwam": {"config": {**base, "protocol": "fastwam", "policy_config": {"chunk": 10}},
                           "env_per": "task"},
+        # stratified over the suite's ten tasks: 10 variants need 7 scenes, the worst case for
+        # scene reuse (the full sweep of these dimensions builds 187 scenes for 1,852 variants)
         "plus": {"config": {"policy": policy, "suite": "libero_plus", "max_steps": steps,
                             "image_size": 256, "extra": plus_extra}, "env_per": "variant"},
+        # the same five dimensions drawn from one base task (--tasks 1), as a sweep's worker
+        # meets them: scene affinity runs a scene's variants back to back, so the harness builds
+        # 3 scenes for 10 variants (the full sweep: 1 per 9.9); the standard loop still builds 10
+        "plus_task": {"config": {"policy": policy, "suite": "libero_plus", "max_steps": steps,
+                                 "image_size": 256, "tasks": (1,), "extra": plus_extra},
+                      "env_per": "variant"},
         # sized like a (short) sweep: each worker's start-up (spawn, imports, building each of
         # its scenes once) and the last episode's tail are per-run costs that a 20,000-episode
         # sweep amortises; at 3 episodes per task they took 20% of the two workers' wall time,
@@ -226,7 +248,7 @@ def same(a: dict, b: dict) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--scenarios", default="clean_openpi,clean_fastwam,plus,workers,memory")
+    ap.add_argument("--scenarios", default="clean_openpi,clean_fastwam,plus,plus_task,workers,memory")
     ap.add_argument("--policy", default="benchmarks.throughput:VisionScripted",
                     help="must read both images at each query")
     ap.add_argument("--max-steps", type=int, default=0, help="0: the protocol's limits")
@@ -234,6 +256,10 @@ def main() -> None:
     ap.add_argument("--scaling-episodes", type=int, default=6,
                     help="per task (4 tasks) in the workers* scenarios; longer sweeps amortise "
                          "each worker's start-up and the last episode's tail")
+    ap.add_argument("--abba", action="store_true",
+                    help="run the standard loop and the harness twice each, in the order "
+                         "standard, harness, harness, standard (cancels a steady drift in the "
+                         "machine's speed; doubles the time)")
     ap.add_argument("--child")
     ap.add_argument("--spec")
     a = ap.parse_args()
@@ -270,13 +296,22 @@ def main() -> None:
                           f"{h['rss_first']:.0f} MB, after ep {h['episodes']}: {h['rss_last']:.0f} MB",
                           h["rss_last"] - h["rss_first"], "n/a", f"{h['peak_rss_mb']:.0f}"))
         else:
-            s = child("standard", scn)
-            h = child("harness", scn)
-            n = len(s["outcomes"])
-            table.append((name, f"standard: {3600 * n / s['wall_s']:.0f} ep/h",
-                          f"harness: {3600 * n / h['wall_s']:.0f} ep/h", s["wall_s"] / h["wall_s"],
-                          same(s, h),
-                          f"{s['peak_rss_mb']:.0f} / {h['peak_rss_mb']:.0f}"))
+            # standard, harness (and with --abba harness, standard again), rated by summed walls
+            order = ("standard", "harness", "harness", "standard") if a.abba else \
+                ("standard", "harness")
+            runs = {"standard": [], "harness": []}
+            for mode in order:
+                r = child(mode, scn)
+                runs[mode].append(r)
+                print(f"  {name} {mode}: {3600 * len(r['outcomes']) / r['wall_s']:.0f} ep/h",
+                      file=sys.stderr, flush=True)
+            s, h = runs["standard"], runs["harness"]
+            verdicts = {same(s[0], r) for r in s[1:] + h}
+            table.append((name, _rate("standard", s), _rate("harness", h),
+                          sum(r["wall_s"] for r in s) / sum(r["wall_s"] for r in h),
+                          "; ".join(sorted(verdicts)),
+                          f"{max(r['peak_rss_mb'] for r in s):.0f} / "
+                          f"{max(r['peak_rss_mb'] for r in h):.0f}"))
         print(f"{name}: {table[-1]}", file=sys.stderr, flush=True)
     print(f"\npolicy={a.policy} max_steps={a.max_steps} episodes/task={a.episodes} "
           f"cpus={os.cpu_count()} renderer={os.environ.get('MUJOCO_GL', 'auto')}")
