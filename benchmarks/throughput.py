@@ -1,7 +1,8 @@
 """Throughput: the standard LIBERO evaluation loop vs this harness, side by side.
 
-    python benchmarks/throughput.py [--scenarios clean_openpi,clean_fastwam,plus,plus_task,workers,memory]
-                                    [--abba]
+    python benchmarks/throughput.py [--scenarios clean_openpi,clean_fastwam,plus,workers,memory]
+                                    [--abba]    (more scenarios: plus_task, workers_state,
+                                                 workers_one_thread)
 
 The standard loop is what openpi / OpenVLA-OFT / LIBERO-Plus evaluations do: a new env per task
 (per variant for LIBERO-Plus), robosuite's hard reset per episode, both cameras rendered at
@@ -192,7 +193,9 @@ def scenarios(policy: str, steps: int, episodes: int, sweep: int = 6) -> dict:
                             "image_size": 256, "extra": plus_extra}, "env_per": "variant"},
         # the same five dimensions drawn from one base task (--tasks 1), as a sweep's worker
         # meets them: scene affinity runs a scene's variants back to back, so the harness builds
-        # 3 scenes for 10 variants (the full sweep: 1 per 9.9); the standard loop still builds 10
+        # 3 scenes for 10 variants (the full sweep: 1 per 9.9); the standard loop still builds 10.
+        # Measured, it gives the same ratio as `plus`: episodes of ~150-220 steps dwarf a 2 s
+        # build, so the ratio is set by rendering every step vs every replan
         "plus_task": {"config": {"policy": policy, "suite": "libero_plus", "max_steps": steps,
                                  "image_size": 256, "tasks": (1,), "extra": plus_extra},
                       "env_per": "variant"},
@@ -248,7 +251,7 @@ def same(a: dict, b: dict) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--scenarios", default="clean_openpi,clean_fastwam,plus,plus_task,workers,memory")
+    ap.add_argument("--scenarios", default="clean_openpi,clean_fastwam,plus,workers,memory")
     ap.add_argument("--policy", default="benchmarks.throughput:VisionScripted",
                     help="must read both images at each query")
     ap.add_argument("--max-steps", type=int, default=0, help="0: the protocol's limits")
