@@ -121,6 +121,7 @@ def build_parser() -> argparse.ArgumentParser:
     ls.add_argument("--policies", action="store_true")
     ls.add_argument("--perturbations", action="store_true")
     ls.add_argument("--suite")
+    ls.add_argument("--tasks", help="libero_plus: base LIBERO task ids, e.g. 0,3 or 0-4")
     _add_liberoplus_args(ls)
     return ap
 
@@ -220,7 +221,8 @@ def cmd_list(a) -> int:
     if a.suite:
         from bench.listing import list_suite
 
-        print(list_suite(a.suite, liberoplus_extra(a)))
+        tasks = int_list(a.tasks, "--tasks") if a.tasks else None
+        print(list_suite(a.suite, liberoplus_extra(a), tasks))
     return 0
 
 

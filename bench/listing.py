@@ -7,21 +7,26 @@ import collections
 from bench.errors import BenchError
 
 
-def list_suite(suite: str, extra: dict) -> str:
+def list_suite(suite: str, extra: dict, tasks=None) -> str:
     from bench.suites import LIBERO_SUITES, canonical_suite, suite_tasks
 
     suite = canonical_suite(suite)
     if suite == "libero_plus":
         from bench.liberoplus import DIMENSIONS, PLUS_SUITES, select
 
-        vs = select(extra)
+        vs = select(extra, tasks)
         counts = collections.Counter((v["task_suite"], v["dimension"]) for v in vs)
         suites = [s for s in PLUS_SUITES if any(c[0] == s for c in counts)]
         return table(suites, list(DIMENSIONS), counts)
     if suite in LIBERO_SUITES:
-        tasks = suite_tasks(suite)
-        lines = [f"{suite}: {len(tasks)} tasks x 50 init states"]
-        lines += [f"  {t.task_id:2d}  {t.language}" for t in tasks]
+        listed = suite_tasks(suite)
+        if tasks is not None:
+            bad = [i for i in tasks if not 0 <= i < len(listed)]
+            if bad:
+                raise BenchError(f"--tasks {bad} out of range for {suite} (0..{len(listed) - 1})")
+            listed = [t for t in listed if t.task_id in set(tasks)]
+        lines = [f"{suite}: {len(suite_tasks(suite))} tasks x 50 init states"]
+        lines += [f"  {t.task_id:2d}  {t.language}" for t in listed]
         return "\n".join(lines)
     raise BenchError(f"Unknown suite {suite!r} for list; try libero_plus or a LIBERO suite")
 

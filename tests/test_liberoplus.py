@@ -141,6 +141,10 @@ def test_tasks_selects_base_tasks_before_the_sample(tmp_path):
     assert specs and {s.task_id for s in specs} == {2}
     with pytest.raises(BenchError, match=r"--tasks \[10\] out of range"):
         lp.select({"task_suites": "libero_spatial"}, tasks=(0, 10))
+    n = len(lp.select({"task_suites": "libero_spatial"}, tasks=(1,)))
+    p = run_bench("list", "--suite", "libero_plus", "--task-suites", "libero_spatial", "--tasks",
+                  "1", check=True)
+    assert p.stdout.strip().splitlines()[-1].endswith(f"| {n} |") and n < 2402 / 5
     out = tmp_path / "run"
     for suite, msg in (("libero_plus", "--tasks [12] out of range for LIBERO-Plus base tasks"),
                        ("libero_plus_sweep", "--tasks [12] out of range for libero_spatial")):
