@@ -19,6 +19,9 @@ work whose result is already in ``mjData``:
   ``nullspace_torques``, and the gripper's own ``format_action``. The first substep of every
   control step (goal setting, history buffers) runs robosuite's code unchanged.
 
+LIBERO's success predicates ask robosuite's ``check_contact`` twice per control step, and it
+loops over the contacts in Python; ``ContactCheck`` gives the same answer from per-geom masks.
+
 Observables are updated by robosuite's own code on every substep, as in the stock loop. The
 ``on_sample`` hook fires right after the substep at which they sample. That is where a camera
 observable would render, one substep before the end of the step. ``tests/test_fast_step.py``
@@ -60,6 +63,54 @@ def unsupported_reason(env) -> str | None:
     return None
 
 
+class ContactCheck:
+    """``MujocoEnv.check_contact`` without its Python loop over contacts: the same answer.
+
+    robosuite tests, for each active contact, whether each geom's name is in each group. That
+    membership is evaluated here once per geom id and group (cached per compiled model), and the
+    contacts' geom pairs are looked up in those masks with numpy. LIBERO's success predicates call
+    this twice per control step (the reward and the done check), at ~0.5 ms each in Python."""
+
+    def __init__(self, env):
+        self.env = env
+        self._model = None
+        self._masks: dict = {}
+
+    def _mask(self, geoms) -> np.ndarray:
+        key = tuple(geoms)
+        mask = self._masks.get(key)
+        if mask is None:
+            m = self.env.sim.model
+            mask = np.array([m.geom_id2name(i) in geoms for i in range(m.ngeom)], dtype=bool)
+            self._masks[key] = mask
+        return mask
+
+    def __call__(self, geoms_1, geoms_2=None) -> bool:
+        from robosuite.models.base import MujocoModel
+
+        # the same argument handling as robosuite's check_contact
+        if type(geoms_1) is str:
+            geoms_1 = [geoms_1]
+        elif isinstance(geoms_1, MujocoModel):
+            geoms_1 = geoms_1.contact_geoms
+        if type(geoms_2) is str:
+            geoms_2 = [geoms_2]
+        elif isinstance(geoms_2, MujocoModel):
+            geoms_2 = geoms_2.contact_geoms
+        d = self.env.sim.data._data
+        if d.ncon == 0:
+            return False
+        if self.env.sim.model._model is not self._model:  # a hard reset compiled a new model
+            self._model, self._masks = self.env.sim.model._model, {}
+        c = d.contact
+        g1, g2 = c.geom1[: d.ncon], c.geom2[: d.ncon]
+        a = self._mask(geoms_1)
+        if geoms_2 is None:
+            return bool(np.any(a[g1] | a[g2]))
+        b = self._mask(geoms_2)
+        return bool(np.any((a[g1] & b[g2]) | (b[g1] & a[g2])))
+
+
 class FastStepper:
     """Steps one robosuite env (the LIBERO problem instance, ``OffScreenRenderEnv.env``)."""
 
@@ -76,6 +127,10 @@ class FastStepper:
                                           f"only replays {owner.__name__}.{name}")
         self.env = env
         self.reason = unsupported_reason(env) if fast else "disabled (fast=False)"
+        # the success predicates' contact test, replaced on this instance only (same answers,
+        # tests/test_fast_step.py::test_contact_check_answers_as_robosuite)
+        if self.reason is None and not isinstance(env.__dict__.get("check_contact"), ContactCheck):
+            env.check_contact = ContactCheck(env)
         self._bound = None  # the controller object the caches below belong to
 
     def _bind(self, robot) -> None:

@@ -1,6 +1,8 @@
 """The fast step is robosuite's step, bit for bit; frames rendered on demand are the standard
 loop's observation frames, pixel for pixel."""
 
+import collections
+
 import numpy as np
 import pytest
 
@@ -118,3 +120,52 @@ def test_a_scene_class_that_overrides_step_is_refused(libero_env):
     finally:
         env.__class__ = cls
     assert FastStepper(env).reason is None
+
+
+def test_contact_check_answers_as_robosuite(libero_env, spatial_task0):
+    """ContactCheck gives robosuite's answer at every success check of a scripted episode that
+    succeeds (so the predicates see contacts begin), and for every pair of the scene's objects,
+    fixtures and the gripper, with and without a second group, at every tenth check."""
+    from robosuite.environments.base import MujocoEnv
+
+    from bench.episode import run_episode
+    from bench.fast_step import ContactCheck
+    from bench.spec import EpisodeSpec
+    from bench.suites import PROTOCOLS, load_init_states
+    from policies.scripted import ScriptedPolicy
+
+    e = libero_env.robosuite_env
+    fast = e.__dict__["check_contact"]
+    assert isinstance(fast, ContactCheck)
+    groups = [*e.objects_dict.values(), *e.fixtures_dict.values(), e.robots[0].gripper,
+              e.robots[0].gripper.contact_geoms[0]]
+    answers, pairs = [], collections.Counter()
+
+    def both(g1, g2=None):
+        x = fast(g1, g2)
+        assert x == MujocoEnv.check_contact(e, g1, g2)
+        answers.append(x)
+        if len(answers) % 10 == 0:
+            for a in groups:
+                for b in [*groups, None]:
+                    y = fast(a, b)
+                    assert y == MujocoEnv.check_contact(e, a, b), (a, b)
+                    pairs[y] += 1
+        return x
+
+    p = PROTOCOLS["openpi"]
+    spec = EpisodeSpec(suite="libero_spatial", task_suite="libero_spatial", task_id=0,
+                       task_name=spatial_task0.name, bddl_file=spatial_task0.bddl_file,
+                       init_states_file=spatial_task0.init_states_file, init_state=0,
+                       instruction=spatial_task0.language, seed=42, policy="scripted",
+                       policy_config={}, max_steps=p.limit("libero_spatial"),
+                       wait_steps=p.wait_steps, replan_steps=p.replan_steps)
+    e.check_contact = both
+    try:
+        out = run_episode(libero_env, ScriptedPolicy(), spec,
+                          load_init_states(spatial_task0.init_states_file)[0])
+    finally:
+        e.check_contact = fast
+    assert out["success"] == 1
+    assert True in answers and False in answers
+    assert pairs[True] > 0 and pairs[False] > 0
