@@ -121,7 +121,8 @@ def build_parser() -> argparse.ArgumentParser:
     ls.add_argument("--policies", action="store_true")
     ls.add_argument("--perturbations", action="store_true")
     ls.add_argument("--suite")
-    ls.add_argument("--tasks", help="libero_plus: base LIBERO task ids, e.g. 0,3 or 0-4")
+    ls.add_argument("--tasks", help="task ids, e.g. 0,3 or 0-4 (libero_plus: the base LIBERO "
+                    "tasks whose variants are counted)")
     _add_liberoplus_args(ls)
     return ap
 

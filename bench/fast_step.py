@@ -19,8 +19,8 @@ work whose result is already in ``mjData``:
   ``nullspace_torques``, and the gripper's own ``format_action``. The first substep of every
   control step (goal setting, history buffers) runs robosuite's code unchanged.
 
-LIBERO's success predicates ask robosuite's ``check_contact`` twice per control step, and it
-loops over the contacts in Python; ``ContactCheck`` gives the same answer from per-geom masks.
+LIBERO's success predicates ask robosuite's ``check_contact`` up to twice per control step, and
+it loops over the contacts in Python; ``ContactCheck`` gives the same answer from per-geom masks.
 
 Observables are updated by robosuite's own code on every substep, as in the stock loop. The
 ``on_sample`` hook fires right after the substep at which they sample. That is where a camera
@@ -69,7 +69,8 @@ class ContactCheck:
     robosuite tests, for each active contact, whether each geom's name is in each group. That
     membership is evaluated here once per geom id and group (cached per compiled model), and the
     contacts' geom pairs are looked up in those masks with numpy. LIBERO's success predicates call
-    this twice per control step (the reward and the done check), at ~0.5 ms each in Python."""
+    this up to twice per control step (the reward and the done check), at 0.2-0.4 ms each in
+    robosuite's Python (``benchmarks/contact_check.py``)."""
 
     def __init__(self, env):
         self.env = env
