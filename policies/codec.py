@@ -14,6 +14,7 @@ Non-obvious behaviours:
 from __future__ import annotations
 
 import math
+import warnings
 from typing import Any
 
 import msgpack
@@ -49,7 +50,9 @@ def _dtype(raw: Any) -> np.dtype:
         raw = raw.decode("ascii", "strict")
     if not isinstance(raw, str) or len(raw) > 16:
         raise DecodeError(f"bad dtype {raw!r}")
-    dt = np.dtype(raw)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a deprecated spelling ('1f', ...) is refused, not warned on
+        dt = np.dtype(raw)
     if (dt.kind not in SAFE_KINDS or dt.hasobject or dt.fields is not None or dt.subdtype
             or dt.itemsize == 0):
         raise DecodeError(f"dtype {raw!r} is not allowed on the wire")

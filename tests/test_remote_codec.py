@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pickle
+import warnings
 
 import msgpack
 import numpy as np
@@ -77,10 +78,14 @@ def _array_map(dtype, shape, data):
     ("<f8", "3", b"\0" * 24),
     ("<f8", [2**40, 2**40], b""),
     ("|S0", [10**9], b""),
+    ("1f", [1], b"\0" * 4),                 # a deprecated spelling: refused, no warning leaks
 ])
 def test_decoder_rejects_dangerous_or_inconsistent_arrays(dtype, shape, data):
-    with pytest.raises(codec.DecodeError):
-        codec.decode(_array_map(dtype, shape, data))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        with pytest.raises(codec.DecodeError):
+            codec.decode(_array_map(dtype, shape, data))
+    assert not caught, [str(w.message) for w in caught]
 
 
 def test_decoder_never_unpickles():
