@@ -36,6 +36,7 @@ from typing import Callable
 
 import mujoco
 import numpy as np
+from robosuite.models.base import MujocoModel
 from robosuite.utils.control_utils import nullspace_torques, opspace_matrices, orientation_error
 
 _BADQPOS, _BADQVEL = mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL
@@ -87,8 +88,6 @@ class ContactCheck:
         return mask
 
     def __call__(self, geoms_1, geoms_2=None) -> bool:
-        from robosuite.models.base import MujocoModel
-
         # the same argument handling as robosuite's check_contact
         if type(geoms_1) is str:
             geoms_1 = [geoms_1]

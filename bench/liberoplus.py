@@ -145,11 +145,12 @@ def select(extra: dict, tasks=None) -> list[dict]:
         from bench.suites import suite_tasks
 
         ids = {s: {t.name: t.task_id for t in suite_tasks(s)} for s in suites}
-        bad = sorted({i for i in tasks if not any(i in m.values() for m in ids.values())})
+        n = max(len(m) for m in ids.values())  # every LIBERO-Plus suite has 10 base tasks
+        keep = set(tasks)
+        bad = sorted(i for i in keep if not 0 <= i < n)
         if bad:
-            top = max(max(m.values()) for m in ids.values())
-            raise BenchError(f"--tasks {bad} out of range for LIBERO-Plus base tasks (0..{top})")
-        vs = [v for v in vs if ids[v["task_suite"]][v["base"]] in set(tasks)]
+            raise BenchError(f"--tasks {bad} out of range for LIBERO-Plus base tasks (0..{n - 1})")
+        vs = [v for v in vs if ids[v["task_suite"]][v["base"]] in keep]
     if extra.get("classification"):
         diff = _classification(extra["classification"])
         for v in vs:
@@ -291,7 +292,7 @@ def plan(cfg) -> list:
 def sweep_plan(cfg) -> list:
     """Seeded LIBERO-Plus-style variants of the 40 LIBERO tasks, for dose-response curves."""
     from bench.spec import EpisodeSpec
-    from bench.suites import suite_tasks
+    from bench.suites import suite_tasks, task_ids
 
     extra = cfg.extra
     dims = (extra.get("dimensions") or ",".join(DIMENSIONS)).split(",")
@@ -308,10 +309,7 @@ def sweep_plan(cfg) -> list:
     specs = []
     for suite in suites:
         tasks = suite_tasks(suite)
-        ids = range(len(tasks)) if cfg.tasks is None else cfg.tasks
-        bad = [i for i in ids if not 0 <= i < len(tasks)]
-        if bad:
-            raise BenchError(f"--tasks {bad} out of range for {suite} (0..{len(tasks) - 1})")
+        ids = task_ids(suite, cfg.tasks)
         max_steps, wait, replan = cfg.resolved_protocol(suite)
         for tid in ids:
             t = tasks[tid]

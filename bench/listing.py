@@ -8,7 +8,7 @@ from bench.errors import BenchError
 
 
 def list_suite(suite: str, extra: dict, tasks=None) -> str:
-    from bench.suites import LIBERO_SUITES, canonical_suite, suite_tasks
+    from bench.suites import LIBERO_SUITES, canonical_suite, suite_tasks, task_ids
 
     suite = canonical_suite(suite)
     if suite == "libero_plus":
@@ -20,13 +20,8 @@ def list_suite(suite: str, extra: dict, tasks=None) -> str:
         return table(suites, list(DIMENSIONS), counts)
     if suite in LIBERO_SUITES:
         listed = suite_tasks(suite)
-        if tasks is not None:
-            bad = [i for i in tasks if not 0 <= i < len(listed)]
-            if bad:
-                raise BenchError(f"--tasks {bad} out of range for {suite} (0..{len(listed) - 1})")
-            listed = [t for t in listed if t.task_id in set(tasks)]
-        lines = [f"{suite}: {len(suite_tasks(suite))} tasks x 50 init states"]
-        lines += [f"  {t.task_id:2d}  {t.language}" for t in listed]
+        lines = [f"{suite}: {len(listed)} tasks x 50 init states"]
+        lines += [f"  {listed[i].task_id:2d}  {listed[i].language}" for i in task_ids(suite, tasks)]
         return "\n".join(lines)
     raise BenchError(f"Unknown suite {suite!r} for list; try libero_plus or a LIBERO suite")
 

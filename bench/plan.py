@@ -11,7 +11,7 @@ from typing import Any
 
 from bench.errors import BenchError
 from bench.spec import EpisodeSpec
-from bench.suites import LIBERO_SUITES, canonical_suite, get_protocol, suite_tasks
+from bench.suites import LIBERO_SUITES, canonical_suite, get_protocol, suite_tasks, task_ids
 
 DEFAULT_SEED = 42
 
@@ -91,10 +91,7 @@ def plan(cfg: RunConfig) -> list[EpisodeSpec]:
     if suite not in LIBERO_SUITES:
         suite_tasks(suite)  # raises the unknown-suite error
     tasks = suite_tasks(suite)
-    ids = list(range(len(tasks))) if cfg.tasks is None else list(cfg.tasks)
-    bad = [i for i in ids if not 0 <= i < len(tasks)]
-    if bad:
-        raise BenchError(f"--tasks {bad} out of range for {suite} (0..{len(tasks) - 1})")
+    ids = task_ids(suite, cfg.tasks)
     pf = perturbation_fields(cfg.perturb)
     max_steps, wait, replan = cfg.resolved_protocol(suite)
     specs = []

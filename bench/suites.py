@@ -143,6 +143,17 @@ def suite_tasks(task_suite: str) -> tuple[TaskInfo, ...]:
     return tuple(out)
 
 
+def task_ids(task_suite: str, tasks) -> list[int]:
+    """``--tasks`` for one LIBERO suite (None: all of them), each checked to be in range."""
+    n = len(suite_tasks(task_suite))
+    ids = list(range(n)) if tasks is None else list(tasks)
+    bad = [i for i in ids if not 0 <= i < n]
+    if bad:
+        raise BenchError(f"--tasks {bad} out of range for {canonical_suite(task_suite)} "
+                         f"(0..{n - 1})")
+    return ids
+
+
 def load_init_states(path: str):
     """LIBERO's init states: the provider's .npz files, or LIBERO-Plus's torch-saved zips."""
     if path.endswith(".pruned_init") and Path(path).is_file():

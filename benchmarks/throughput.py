@@ -136,7 +136,7 @@ def _scaling_row(name: str, ones: list[dict], twos: list[dict]) -> tuple:
     def side(runs: list[dict], workers: int, where: str) -> str:
         n = sum(len(r["outcomes"]) for r in runs)
         wall = sum(r["wall_s"] for r in runs)
-        each = ", ".join(f"{3600 * len(r['outcomes']) / r['wall_s']:.0f}" for r in runs)
+        each = ", ".join(f"{_eph(r):.0f}" for r in runs)
         cpu = sum(r["cpu_s"] for r in runs)
         # a row's wall_s runs from reset to the last step; the rest of the workers' wall is
         # start-up, scene builds, hand-offs and the tail where one worker waits for the other
@@ -153,12 +153,16 @@ def _scaling_row(name: str, ones: list[dict], twos: list[dict]) -> tuple:
             f"{max(r['peak_rss_mb'] for r in twos):.0f}")
 
 
+def _eph(run: dict) -> float:
+    """Episodes per hour of one run."""
+    return 3600 * len(run["outcomes"]) / run["wall_s"]
+
+
 def _rate(label: str, runs: list[dict]) -> str:
     n = sum(len(r["outcomes"]) for r in runs)
     out = f"{label}: {3600 * n / sum(r['wall_s'] for r in runs):.0f} ep/h"
     if len(runs) > 1:
-        out += " (runs: " + ", ".join(f"{3600 * len(r['outcomes']) / r['wall_s']:.0f}"
-                                      for r in runs) + ")"
+        out += " (runs: " + ", ".join(f"{_eph(r):.0f}" for r in runs) + ")"
     return out
 
 
@@ -290,7 +294,7 @@ def main() -> None:
             for w in (1, 2, 2, 1):
                 r = child("harness", {**scn, "workers": w}, env)
                 runs[w].append(r)
-                print(f"  {name} --workers {w}: {3600 * len(r['outcomes']) / r['wall_s']:.0f} ep/h",
+                print(f"  {name} --workers {w}: {_eph(r):.0f} ep/h",
                       file=sys.stderr, flush=True)
             table.append(_scaling_row(name, runs[1], runs[2]))
         elif name == "memory":
@@ -306,7 +310,7 @@ def main() -> None:
             for mode in order:
                 r = child(mode, scn)
                 runs[mode].append(r)
-                print(f"  {name} {mode}: {3600 * len(r['outcomes']) / r['wall_s']:.0f} ep/h",
+                print(f"  {name} {mode}: {_eph(r):.0f} ep/h",
                       file=sys.stderr, flush=True)
             s, h = runs["standard"], runs["harness"]
             verdicts = {same(s[0], r) for r in s[1:] + h}
