@@ -16,15 +16,34 @@ def group_of(row: dict) -> str:
     return f"{row['dimension']} L{row['level']}" if row.get("level") else row["dimension"]
 
 
+def _label(r: dict) -> str:
+    return r.get("_label") or r["policy"]
+
+
+def resolve(rows: list[dict], name: str) -> str:
+    """A report label, or a policy name that covers exactly one label."""
+    labels = sorted({_label(r) for r in rows})
+    if name in labels:
+        return name
+    matches = sorted({_label(r) for r in rows if r["policy"] == name})
+    if len(matches) == 1:
+        return matches[0]
+    if matches:
+        raise BenchError(f"--compare: {name!r} covers several configurations here "
+                         f"({'; '.join(matches)}); pass one of these labels")
+    raise BenchError(f"--compare: no ok rows for policy {name!r}; policies here: "
+                     f"{', '.join(labels)}")
+
+
 def pairs(rows: list[dict], a: str, b: str) -> dict[str, list[tuple[int, int]]]:
+    a, b = resolve(rows, a), resolve(rows, b)
     by = {a: {}, b: {}}
     for r in rows:
-        if r["policy"] in by and r["status"] == "ok":
-            by[r["policy"]][r["scene_key"]] = r
+        if _label(r) in by and r["status"] == "ok":
+            by[_label(r)][r["scene_key"]] = r
     for p in (a, b):
         if not by[p]:
-            have = sorted({r["policy"] for r in rows})
-            raise BenchError(f"--compare: no ok rows for policy {p!r}; policies here: {', '.join(have)}")
+            raise BenchError(f"--compare: no ok rows for policy {p!r}")
     out: dict[str, list] = collections.defaultdict(list)
     for key in sorted(set(by[a]) & set(by[b])):
         ra, rb = by[a][key], by[b][key]
@@ -37,13 +56,14 @@ def pairs(rows: list[dict], a: str, b: str) -> dict[str, list[tuple[int, int]]]:
 
 def compare_md(rows: list[dict], a: str, b: str) -> str:
     ps = pairs(rows, a, b)
+    a, b = resolve(rows, a), resolve(rows, b)
     lines = [f"### Paired comparison: {a} - {b} (same scenes, same seeds)",
              f"| group | pairs | {a} (%) | {b} (%) | diff (pp) | 95% CI (paired bootstrap) | "
              f"McNemar p | {a} wins | {b} wins |", "|---|---|---|---|---|---|---|---|---|"]
     allp = []
-    for g in sorted(ps) + ["all"]:
-        pr = allp if g == "all" else ps[g]
-        if g != "all":
+    for g in sorted(ps) + ["all (pooled)"]:
+        pr = allp if g == "all (pooled)" else ps[g]
+        if g != "all (pooled)":
             allp.extend(pr)
         xa, xb = [x for x, _ in pr], [y for _, y in pr]
         d, lo, hi = stats.paired_bootstrap(xa, xb)
@@ -52,4 +72,12 @@ def compare_md(rows: list[dict], a: str, b: str) -> str:
         lines.append(f"| {g} | {len(pr)} | {100 * stats.mean(xa):.1f} | {100 * stats.mean(xb):.1f}"
                      f" | {100 * d:+.1f} | [{100 * lo:+.1f}, {100 * hi:+.1f}] | "
                      f"{stats.mcnemar_p(wb, wa):.3g} | {wa} | {wb} |")
+    if len(ps) > 1:
+        groups = [ps[g] for g in sorted(ps)]
+        d, lo, hi = stats.stratified_bootstrap(groups)
+        ma = stats.mean(stats.mean(x for x, _ in g) for g in groups)
+        mb = stats.mean(stats.mean(y for _, y in g) for g in groups)
+        lines.append(f"| mean over the {len(ps)} groups (unweighted, as Avg.) | {len(allp)} | "
+                     f"{100 * ma:.1f} | {100 * mb:.1f} | {100 * d:+.1f} | "
+                     f"[{100 * lo:+.1f}, {100 * hi:+.1f}] (resampled within groups) | - | - | - |")
     return "\n".join(lines) + "\n"

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from bench.report import LIBERO_COLS, PLUS_COLS, PLUS_NAMES
+from bench.report import LIBERO_COLS, PARTIAL, PLUS_COLS, PLUS_NAMES, _avg_md, _cell_md
 from bench.suites import SUITE_COLUMNS
 
 # Two seeds each; per-column values, then the paper's Avg.
@@ -22,15 +22,18 @@ POLICY_NAMES = {"fastwam": "Fast-WAM", "fastwam_joint": "Fast-WAM-Joint", "dream
                 "dreamwam_uncond": "DreamWAM-uncond"}
 
 
-def _rows(title, cols, names, measured, paper, digits, pooled=False):
+def _rows(title, cols, names, measured, paper, digits):
     head = ["Policy", "source"] + [names[c] for c in cols] + ["Avg."]
     out = [f"### {title}: measured vs the DreamWAM paper (reference, two seeds)",
            "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for pol in (measured.policies() if measured else []):
-        cells = [measured.cell(pol, c) for c in cols]
-        out.append("| " + " | ".join([pol, "measured"] + [
-            "-" if v is None else f"{100 * v:.{digits}f}" for v in cells] +
-            [("-" if measured.avg(pol) is None else f"{100 * measured.avg(pol):.{digits}f}")]) + " |")
+        out.append("| " + " | ".join([pol, "measured"] + [_cell_md(measured, pol, c) for c in cols]
+                                     + [_avg_md(measured, pol)]) + " |")
+        if measured.substitutes[pol]:
+            out.append("| " + " | ".join(
+                [pol, "substitute share"] + [f"{100 * measured.substitutes[pol][c] / n:.0f}%"
+                                             if (n := measured.episodes(pol, c)) else "-"
+                                             for c in cols] + [""]) + " |")
     for name, (vals, avg) in paper.items():
         out.append("| " + " | ".join([f"*{name}*", "*paper (reference)*"] +
                                      [f"*{v:.{digits}f}*" for v in vals] + [f"*{avg:.{digits}f}*"]) + " |")
@@ -42,5 +45,6 @@ def reference_md(tables) -> str:
     parts = [_rows("LIBERO-Plus", PLUS_COLS, PLUS_NAMES, by.get("LIBERO-Plus"), PAPER_PLUS, 2),
              _rows("LIBERO", LIBERO_COLS, SUITE_COLUMNS, by.get("LIBERO"), PAPER_LIBERO, 1)]
     return "\n".join(parts) + ("Reference rows are the paper's reported numbers, not measured "
-                               "here. Policy names map: " + ", ".join(
+                               f"here. * Avg. over the columns present only; {PARTIAL} from a run "
+                               "that has not finished. Policy names map: " + ", ".join(
                                    f"{k} = {v}" for k, v in POLICY_NAMES.items()) + ".\n")

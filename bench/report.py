@@ -3,30 +3,138 @@
 Definitions (the DreamWAM paper's):
 - a cell's rate for one seed = successes / ok episodes of that seed (error rows are excluded and
   counted separately); the printed cell = the mean of the per-seed rates;
-- Avg. = the unweighted mean of the printed cells of the row;
-- Pooled (LIBERO-Plus) = all successes / all ok episodes of the row, as LIBERO-Plus's "Total".
+- Avg. = the unweighted mean of the printed cells of the row (LIBERO: the four suites; LIBERO-90,
+  when present, is shown after Avg. and not averaged in);
+- Pooled (LIBERO-Plus) = all successes / all ok episodes of the row over every seed, as
+  LIBERO-Plus's own "Total".
+
+Where the numbers come from: every episodes*.csv under the paths is read; the files of one
+directory are one run (shards included), whose manifest says how many episodes it planned. A
+run's rows are its latest row per episode key. The "Runs" table lists every run with its done /
+planned count, and a cell with rows from a run that has not finished is marked †. Runs of one
+policy name whose manifests differ in what changes results (policy config, protocol, step
+limits, image size, versions, renderer) are reported as separate rows, labelled by what differs.
+One episode key in two runs of the same label would be counted twice: that is refused.
 """
 
 from __future__ import annotations
 
 import collections
 import csv
+import dataclasses
 import io
 import json
+import os
 from pathlib import Path
 
 from bench import stats
 from bench.errors import BenchError
-from bench.results import latest_by_key, read_rows
+from bench.results import MANIFEST, latest_by_key, read_rows
 from bench.suites import SUITE_COLUMNS
 
 LIBERO_COLS = ["libero_spatial", "libero_object", "libero_goal", "libero_10"]
 PLUS_COLS = ["camera", "robot", "language", "light", "background", "noise", "layout"]
 PLUS_NAMES = {"camera": "Cam.", "robot": "Robot", "language": "Lang.", "light": "Light",
               "background": "Bg.", "noise": "Noise", "layout": "Layout"}
+#: manifest config fields that change a policy's results; runs differing in them never pool
+IDENTITY_KEYS = ("policy", "policy_config", "protocol", "max_steps", "wait_steps", "replan_steps",
+                 "image_size")
+PARTIAL = "\u2020"  # dagger
 
 
-def load(paths) -> list[dict]:
+@dataclasses.dataclass
+class Run:
+    """One run dir: its manifest (None if absent) and its latest row per episode key."""
+
+    path: Path
+    manifest: dict | None
+    rows: list[dict]
+
+    @property
+    def config(self) -> dict:
+        return (self.manifest or {}).get("config") or {}
+
+    @property
+    def planned(self) -> int | None:
+        n = (self.manifest or {}).get("n_planned")
+        return int(n) if isinstance(n, int) else None
+
+    @property
+    def complete(self) -> bool | None:
+        """True when every planned episode has a row; None when there is no manifest."""
+        return None if self.planned is None else len(self.rows) >= self.planned
+
+    def identity(self) -> dict | None:
+        if self.manifest is None:
+            return None
+        c = self.config
+        return {**{k: c.get(k) for k in IDENTITY_KEYS},
+                **{f"versions.{k}": v for k, v in (self.manifest.get("fingerprint") or {}).items()}}
+
+
+def _read_manifest(path: Path) -> dict | None:
+    mpath = path / MANIFEST
+    if not mpath.is_file():
+        return None
+    try:
+        m = json.loads(mpath.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        raise BenchError(f"{mpath} is corrupt (not JSON); restore it or report the episodes.csv "
+                         "file alone") from None
+    if not isinstance(m, dict):
+        raise BenchError(f"{mpath} is not a manifest written by `bench run`")
+    return m
+
+
+def _short(v) -> str:
+    s = v if isinstance(v, str) else json.dumps(v, sort_keys=True, separators=(",", ":"))
+    s = s.rsplit("/", 1)[-1] if isinstance(v, str) else s  # a path: its file name
+    return s if len(s) <= 32 else s[:29] + "..."
+
+
+def _flat(ident: dict) -> dict:
+    out = {}
+    for k, v in ident.items():
+        if isinstance(v, dict) and k == "policy_config":
+            out.update({f"{k2}": v2 for k2, v2 in v.items()})
+        else:
+            out[k] = v
+    return out
+
+
+def _labels(runs: list[Run]) -> None:
+    """Set row["_label"]: the policy name, plus what differs where one name covers several
+    result-changing configurations."""
+    by_policy: dict[str, dict[str, list[tuple[Run, dict | None]]]] = collections.defaultdict(dict)
+    for run in runs:
+        ident = run.identity()
+        for pol in {r["policy"] for r in run.rows}:
+            key = json.dumps(ident, sort_keys=True, default=str)
+            by_policy[pol].setdefault(key, []).append((run, ident))
+    for pol, idents in by_policy.items():
+        flats = {k: (None if v[0][1] is None else _flat(v[0][1])) for k, v in idents.items()}
+        fields = sorted({f for fl in flats.values() if fl for f in fl})
+        differ = [f for f in fields if len({json.dumps((fl or {}).get(f), sort_keys=True,
+                                                       default=str) for fl in flats.values()}) > 1]
+        names = {}
+        for i, (key, fl) in enumerate(sorted(flats.items())):
+            if len(flats) == 1:
+                name = pol
+            elif fl is None:
+                name = f"{pol} (no manifest)"
+            else:
+                name = f"{pol} ({', '.join(f'{f}={_short(fl.get(f))}' for f in differ)})"
+            if name in names.values():
+                name = f"{name} #{i + 1}"
+            names[key] = name
+        for key, members in idents.items():
+            for run, _ in members:
+                for r in run.rows:
+                    if r["policy"] == pol:
+                        r["_label"] = names[key]
+
+
+def load_runs(paths) -> list[Run]:
     files = []
     for p in map(Path, paths):
         if p.is_file():
@@ -37,24 +145,62 @@ def load(paths) -> list[dict]:
             raise BenchError(f"{p} does not exist; pass a run dir or a folder of run dirs")
     if not files:
         raise BenchError(f"no episodes.csv under {', '.join(map(str, paths))}; run `bench run` first")
-    rows = []
+    by_dir: dict[Path, list[Path]] = {}
     for f in files:
-        rows.extend(read_rows(f))
-    return list(latest_by_key(rows).values())
+        by_dir.setdefault(f.resolve().parent, [])
+        if f.resolve() not in by_dir[f.resolve().parent]:
+            by_dir[f.resolve().parent].append(f.resolve())
+    runs = []
+    for d, fs in sorted(by_dir.items()):
+        rows = []
+        for f in fs:
+            rows.extend(read_rows(f))
+        run = Run(d, _read_manifest(d), list(latest_by_key(rows).values()))
+        for r in run.rows:
+            r["_run"] = run
+        runs.append(run)
+    if not any(run.rows for run in runs):
+        raise BenchError(f"no episode rows yet under {', '.join(map(str, paths))} "
+                         f"({len(runs)} run dir(s), none with a finished episode)")
+    _labels(runs)
+    seen: dict[tuple[str, str], Path] = {}
+    for run in runs:
+        for r in run.rows:
+            k = (r["_label"], r["episode_key"])
+            if k in seen:
+                raise BenchError(
+                    f"episode {r['episode_key']} of {r['_label']} is in two run dirs, {seen[k]} "
+                    f"and {run.path}: the same run twice would be counted twice; report one of "
+                    "them (move the copy aside)")
+            seen[k] = run.path
+    return runs
+
+
+def load(paths) -> list[dict]:
+    """Every row the report counts, each with its ``_label`` and ``_run``."""
+    return [r for run in load_runs(paths) for r in run.rows]
 
 
 class Table:
-    """counts[policy][column][seed] = [successes, ok episodes]; errors counted beside."""
+    """counts[label][column][seed] = [successes, ok episodes]; errors counted beside."""
 
-    def __init__(self, title: str, columns: list[str], names: dict[str, str], digits: int):
+    def __init__(self, title: str, columns: list[str], names: dict[str, str], digits: int,
+                 after: list[str] = (), average: bool = True):
         self.title, self.columns, self.names, self.digits = title, columns, names, digits
+        self.after = list(after)  # shown after Avg., not averaged
+        self.average = average
         self.counts = collections.defaultdict(
             lambda: collections.defaultdict(lambda: collections.defaultdict(lambda: [0, 0])))
         self.errors = collections.defaultdict(collections.Counter)
         self.substitutes = collections.defaultdict(collections.Counter)
+        #: partial[label] = columns holding rows from a run that has not finished
+        self.partial = collections.defaultdict(set)
 
     def add(self, row: dict, column: str, label: str | None = None) -> None:
-        pol = label or row["policy"]
+        pol = label or row.get("_label") or row["policy"]
+        run = row.get("_run")
+        if run is not None and run.complete is False:
+            self.partial[pol].add(column)
         if row.get("fidelity") == "substitute":
             self.substitutes[pol][column] += 1
         if row["status"] != "ok":
@@ -75,7 +221,12 @@ class Table:
         return stats.mean(vals) if vals else None
 
     def complete(self, pol: str) -> bool:
+        """Every averaged column has rows (the runs behind them may still be partial)."""
         return all(self.cell(pol, c) is not None for c in self.columns)
+
+    def final(self, pol: str) -> bool:
+        """Every averaged column has rows and none of them is from an unfinished run."""
+        return self.complete(pol) and not (self.partial[pol] & set(self.columns))
 
     def pooled(self, pol: str) -> tuple[int, int]:
         k = n = 0
@@ -84,64 +235,131 @@ class Table:
                 k, n = k + kk, n + nn
         return k, n
 
+    def episodes(self, pol: str, col: str) -> int:
+        """Rows of the cell, ok and error."""
+        return sum(x[1] for x in self.counts[pol].get(col, {}).values()) + self.errors[pol][col]
+
     def policies(self) -> list[str]:
         return sorted(set(self.counts) | set(self.errors))
 
+    def shown(self) -> list[str]:
+        return self.columns + self.after
+
+
+def _suite_name(s: str) -> str:
+    return SUITE_COLUMNS.get(s, s)
+
+
+def _perturbed_column(r: dict) -> str:
+    """--perturb rows: the run's perturbation spec (rows hold realised values, which vary per
+    episode); official variants (libero_plus_sweep): dimension and level."""
+    spec = (r["_run"].config.get("perturb") if r.get("_run") else None) or []
+    if spec:
+        what = "; ".join(f"{n}:" + ",".join(f"{k}={v}" for k, v in sorted(p.items()))
+                         if p else n for n, p in spec)
+    else:
+        what = f"{r['dimension']} L{r['level']}" if r.get("level") else r["dimension"]
+    return f"{_suite_name(r['task_suite'])} {what}"
+
 
 def build_tables(rows: list[dict], detail: bool = False) -> list[Table]:
-    clean = Table("LIBERO", LIBERO_COLS + ["libero_90"],
-                  {**SUITE_COLUMNS}, 1)
+    clean = Table("LIBERO", list(LIBERO_COLS), {**SUITE_COLUMNS}, 1)
     plus = Table("LIBERO-Plus", PLUS_COLS, PLUS_NAMES, 2)
     by_suite = Table("LIBERO-Plus per suite", PLUS_COLS, PLUS_NAMES, 2)
     by_level = Table("LIBERO-Plus per level (difficulty, or layout level)", PLUS_COLS, PLUS_NAMES, 2)
-    other = Table("Perturbed (per dimension and level)", [], {}, 1)
+    other = Table("Perturbed (per perturbation, suite and level)", [], {}, 1, average=False)
     for r in rows:
+        label = r.get("_label") or r["policy"]
         if r["suite"] == "libero_plus":
             plus.add(r, r["dimension"])
-            by_suite.add(r, r["dimension"], f"{r['policy']} / {r['task_suite']}")
+            by_suite.add(r, r["dimension"], f"{label} / {r['task_suite']}")
             lvl = f"L{r['level']}" if r.get("level") else "no level"
-            by_level.add(r, r["dimension"], f"{r['policy']} / {lvl}")
+            by_level.add(r, r["dimension"], f"{label} / {lvl}")
         elif r["dimension"] == "clean":
             clean.add(r, r["task_suite"])
         else:
-            col = f"{r['dimension']} L{r['level']}" if r.get("level") else r["dimension"]
+            col = _perturbed_column(r)
             if col not in other.columns:
                 other.columns.append(col)
                 other.names[col] = col
             other.add(r, col)
-    if not any(clean.counts[p].get("libero_90") for p in clean.counts):
-        clean.columns = LIBERO_COLS
+    extra = sorted(({c for p in clean.counts for c in clean.counts[p]} |
+                    {c for p in clean.errors for c in clean.errors[p]}) - set(LIBERO_COLS))
+    clean.after = extra  # libero_90 (and any other clean suite): shown, not in Avg.
     other.columns.sort()
-    extra = (by_suite, by_level) if detail else ()
-    return [t for t in (clean, plus, *extra, other) if t.policies()]
+    tabs = (by_suite, by_level) if detail else ()
+    return [t for t in (clean, plus, *tabs, other) if t.policies()]
 
 
 def _pct(v, digits) -> str:
     return "-" if v is None else f"{100 * v:.{digits}f}"
 
 
+def _shown_path(p: Path) -> str:
+    rel = os.path.relpath(p)
+    return str(p) if rel.startswith("..") else rel
+
+
+def runs_md(runs: list[Run]) -> str:
+    lines = ["### Runs (where every number below comes from)",
+             "| run dir | policy | suite | seeds | episodes done / planned | errors | status |",
+             "|---|---|---|---|---|---|---|"]
+    for run in runs:
+        labels = sorted({r["_label"] for r in run.rows}) or [run.config.get("policy", "?")]
+        errs = sum(1 for r in run.rows if r["status"] != "ok")
+        seeds = run.config.get("seeds") or sorted({int(r["seed"]) for r in run.rows})
+        status = {True: "complete", False: f"**incomplete** ({PARTIAL})",
+                  None: "no manifest: planned count unknown"}[run.complete]
+        planned = "?" if run.planned is None else str(run.planned)
+        suites = run.config.get("suite") or ", ".join(sorted({r["suite"] for r in run.rows}))
+        lines.append(f"| {_shown_path(run.path)} | {', '.join(labels)} | {suites} | "
+                     f"{', '.join(map(str, seeds))} | {len(run.rows)} / {planned} | {errs} | "
+                     f"{status} |")
+    return "\n".join(lines) + "\n"
+
+
+def _cell_md(t: Table, pol: str, col: str) -> str:
+    return _pct(t.cell(pol, col), t.digits) + (PARTIAL if col in t.partial[pol] else "")
+
+
+def _avg_md(t: Table, pol: str) -> str:
+    mark = "" if t.complete(pol) else "*"
+    mark += PARTIAL if t.partial[pol] & set(t.columns) else ""
+    return _pct(t.avg(pol), t.digits) + mark
+
+
 def markdown(tables: list[Table], detail: bool) -> str:
     out = []
     for t in tables:
         plus = t.title.startswith("LIBERO-Plus")
-        head = ["Policy"] + [t.names.get(c, c) for c in t.columns] + ["Avg."] + (["Pooled"] if plus else [])
+        head = (["Policy"] + [t.names.get(c, c) for c in t.columns] + (["Avg."] if t.average else [])
+                + [t.names.get(c, c) for c in t.after] + (["Pooled"] if plus else []))
         out.append(f"### {t.title} success rate (%), mean over seeds")
         out += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         for pol in t.policies():
-            cells = [_pct(t.cell(pol, c), t.digits) for c in t.columns]
-            avg = _pct(t.avg(pol), t.digits) + ("" if t.complete(pol) else "*")
+            cells = [_cell_md(t, pol, c) for c in t.columns]
+            avg = [_avg_md(t, pol)] if t.average else []
+            after = [_cell_md(t, pol, c) for c in t.after]
             k, n = t.pooled(pol)
-            pooled = [_pct(k / n if n else None, t.digits)] if plus else []
-            out.append("| " + " | ".join([pol] + cells + [avg] + pooled) + " |")
+            pooled = [_pct(k / n if n else None, t.digits) + (
+                PARTIAL if t.partial[pol] & set(t.columns) else "")] if plus else []
+            out.append("| " + " | ".join([pol] + cells + avg + after + pooled) + " |")
             if t.substitutes[pol]:
-                share = []
-                for c in t.columns:
-                    n = sum(x[1] for x in t.counts[pol].get(c, {}).values()) + t.errors[pol][c]
-                    share.append(f"{100 * t.substitutes[pol][c] / n:.0f}%" if n else "-")
-                out.append("| " + " | ".join([f"{pol}: substitute share"] + share + [""] +
-                                             ([""] if plus else [])) + " |")
-        if any(not t.complete(p) for p in t.policies()):
-            out.append("\n\\* Avg. over the columns present only.")
+                share = [f"{100 * t.substitutes[pol][c] / t.episodes(pol, c):.0f}%"
+                         if t.episodes(pol, c) else "-" for c in t.shown()]
+                out.append("| " + " | ".join([f"{pol}: substitute share"] + share[:len(t.columns)]
+                                             + ([""] if t.average else []) + share[len(t.columns):]
+                                             + ([""] if plus else [])) + " |")
+        notes = []
+        if t.average and any(not t.complete(p) for p in t.policies()):
+            notes.append("\\* Avg. over the columns present only.")
+        if any(t.partial[p] for p in t.policies()):
+            notes.append(f"{PARTIAL} includes rows of a run that has not finished (see Runs): "
+                         "provisional, not a final number.")
+        if t.after and t.average:
+            notes.append(f"Avg. is over {', '.join(t.names.get(c, c) for c in t.columns)} only.")
+        if notes:
+            out.append("\n" + "  \n".join(notes))
         out.append("")
         if any(t.substitutes.values()):
             out.append("Substitute rows ran a native transform in place of an upstream scene that "
@@ -152,10 +370,11 @@ def markdown(tables: list[Table], detail: bool) -> str:
 
 
 def detail_md(t: Table) -> str:
-    lines = [f"#### {t.title}: detail", "| Policy | Column | per-seed (%) | std | successes / n "
-             "| Wilson 95% | errors |", "|---|---|---|---|---|---|---|"]
+    lines = [f"#### {t.title}: detail", "| Policy | Column | per-seed (%) | std across seeds | "
+             "successes / n, all seeds | Wilson 95% of the pooled k/n | errors |",
+             "|---|---|---|---|---|---|---|"]
     for pol in t.policies():
-        for col in t.columns:
+        for col in t.shown():
             seeds = t.counts[pol].get(col, {})
             if not seeds and not t.errors[pol][col]:
                 continue
@@ -165,16 +384,16 @@ def detail_md(t: Table) -> str:
             k = sum(v[0] for v in seeds.values())
             n = sum(v[1] for v in seeds.values())
             lo, hi = stats.wilson(k, n)
-            lines.append(f"| {pol} | {t.names.get(col, col)} | {per or '-'} | "
-                         f"{100 * stats.std(rates):.2f} | {k} / {n} | "
+            sd = f"{100 * stats.std(rates):.2f}" if len(rates) > 1 else "- (one seed)"
+            lines.append(f"| {pol} | {t.names.get(col, col)} | {per or '-'} | {sd} | {k} / {n} | "
                          f"{'-' if not n else f'{100 * lo:.1f}-{100 * hi:.1f}'} | "
                          f"{t.errors[pol][col]} |")
     return "\n".join(lines) + "\n"
 
 
 def errors_md(rows: list[dict]) -> str:
-    errs = collections.Counter((r["policy"], r["error"].split(":")[0]) for r in rows
-                               if r["status"] != "ok")
+    errs = collections.Counter((r.get("_label") or r["policy"], r["error"].split(":")[0])
+                               for r in rows if r["status"] != "ok")
     if not errs:
         return ""
     lines = ["### Errors (excluded from rates)", "| Policy | reason | episodes |", "|---|---|---|"]
@@ -182,39 +401,53 @@ def errors_md(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+RECORD_FIELDS = ["table", "policy", "column", "seed", "successes", "episodes", "rate", "errors",
+                 "substitutes", "final"]
+
+
 def as_records(tables: list[Table]) -> list[dict]:
+    """One record per (table, policy, column, seed), per column mean and per row Avg.;
+    ``final`` is False where a run behind the number has not finished (or a column is missing
+    from an Avg.)."""
     recs = []
     for t in tables:
         for pol in t.policies():
-            for col in t.columns:
+            for col in t.shown():
+                fin = col not in t.partial[pol]
                 for seed, (k, n) in sorted(t.counts[pol].get(col, {}).items()):
                     recs.append({"table": t.title, "policy": pol, "column": col, "seed": seed,
                                  "successes": k, "episodes": n,
-                                 "rate": k / n if n else None})
+                                 "rate": k / n if n else None, "final": fin})
                 recs.append({"table": t.title, "policy": pol, "column": col, "seed": "mean",
-                             "rate": t.cell(pol, col), "errors": t.errors[pol][col]})
-            recs.append({"table": t.title, "policy": pol, "column": "Avg.", "seed": "mean",
-                         "rate": t.avg(pol)})
-            k, n = t.pooled(pol)
-            recs.append({"table": t.title, "policy": pol, "column": "Pooled", "seed": "all",
-                         "successes": k, "episodes": n, "rate": k / n if n else None})
+                             "rate": t.cell(pol, col), "errors": t.errors[pol][col],
+                             "substitutes": t.substitutes[pol][col], "final": fin})
+            if t.average:
+                recs.append({"table": t.title, "policy": pol, "column": "Avg.", "seed": "mean",
+                             "rate": t.avg(pol), "final": t.final(pol)})
+            if t.title.startswith("LIBERO-Plus"):
+                k, n = t.pooled(pol)
+                recs.append({"table": t.title, "policy": pol, "column": "Pooled", "seed": "all",
+                             "successes": k, "episodes": n, "rate": k / n if n else None,
+                             "final": t.final(pol)})
     return recs
 
 
 def render(paths, fmt: str = "md", detail: bool = False, compare=None, reference=None) -> str:
-    rows = load(paths)
+    if fmt != "md" and (compare or reference):
+        raise BenchError("--compare and --reference print markdown tables only; drop --format "
+                         f"{fmt}, or run the report twice")
+    runs = load_runs(paths)
+    rows = [r for run in runs for r in run.rows]
     tables = build_tables(rows, detail)
     if fmt == "json":
         return json.dumps(as_records(tables), indent=1)
     if fmt == "csv":
-        recs = as_records(tables)
         buf = io.StringIO()
-        w = csv.DictWriter(buf, ["table", "policy", "column", "seed", "successes", "episodes",
-                                 "rate", "errors"], lineterminator="\n")
+        w = csv.DictWriter(buf, RECORD_FIELDS, lineterminator="\n")
         w.writeheader()
-        w.writerows(recs)
+        w.writerows(as_records(tables))
         return buf.getvalue()
-    parts = [markdown(tables, detail), errors_md(rows)]
+    parts = [runs_md(runs), markdown(tables, detail), errors_md(rows)]
     if compare:
         from bench.compare import compare_md
 

@@ -85,19 +85,29 @@ def repair_torn(path: Path, log=print) -> int:
     return len(tail)
 
 
+#: the columns readers use (the report, compare, resume); a file without them is not ours
+READ_COLUMNS = {"episode_key", "policy", "suite", "task_suite", "dimension", "level", "fidelity",
+                "seed", "success", "status", "error", "scene_key"}
+
+
 def read_rows(path: Path) -> list[dict]:
-    """Rows of one episodes.csv, in file order (a torn last line is never returned)."""
+    """Rows of one episodes.csv, in file order (a torn last line is never returned). A row that
+    cannot be counted (bad status, seed or success) is an error naming its file and line."""
     path = Path(path)
     if not path.is_file():
         return []
-    with open(path, newline="") as f:
-        text = f.read()
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            text = f.read()
+    except UnicodeDecodeError as e:
+        raise BenchError(f"{path} is not a UTF-8 episodes file (byte {e.start}); point at a run "
+                         "dir written by `bench run`") from None
     if text and not text.endswith("\n"):
         text = text[: text.rfind("\n") + 1]
     reader = csv.DictReader(io.StringIO(text))
     if reader.fieldnames is None:
         return []
-    missing = {"episode_key", "success", "status"} - set(reader.fieldnames)
+    missing = READ_COLUMNS - set(reader.fieldnames)
     if missing:
         raise BenchError(f"{path} is not an episodes file (missing columns {sorted(missing)}); "
                          "point at a run dir written by `bench run`")
@@ -106,8 +116,24 @@ def read_rows(path: Path) -> list[dict]:
         if None in r or any(v is None for v in r.values()):
             raise BenchError(f"{path}:{i} has the wrong number of fields; the file is corrupt. "
                              "Move the bad line aside and run again")
+        bad = _bad_field(r)
+        if bad:
+            raise BenchError(f"{path}:{i} has {bad}; the file is corrupt or edited. Move the bad "
+                             "line aside and run again")
         rows.append(r)
     return rows
+
+
+def _bad_field(r: dict) -> str:
+    if r["status"] not in ("ok", "error"):
+        return f"status {r['status']!r} (not ok or error)"
+    if not r["seed"].lstrip("-").isdigit():
+        return f"seed {r['seed']!r} (not an integer)"
+    if r["status"] == "ok" and r["success"] not in ("0", "1"):
+        return f"success {r['success']!r} on an ok row (not 0 or 1)"
+    if not r["episode_key"]:
+        return "an empty episode_key"
+    return ""
 
 
 def latest_by_key(rows: list[dict]) -> dict[str, dict]:

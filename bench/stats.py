@@ -42,6 +42,23 @@ def paired_bootstrap(a: list[int], b: list[int], n_boot: int = 2000, seed: int =
     return (sum(d) / n, boots[int(0.025 * n_boot)], boots[int(0.975 * n_boot) - 1])
 
 
+def stratified_bootstrap(groups: list[list[tuple[int, int]]], n_boot: int = 2000, seed: int = 0):
+    """The unweighted mean over groups of each group's paired difference, with a 95% percentile
+    interval from resampling pairs within each group (the groups' sizes stay fixed)."""
+    groups = [g for g in groups if g]
+    if not groups:
+        return (float("nan"), float("nan"), float("nan"))
+    diffs = [[x - y for x, y in g] for g in groups]
+    rng = random.Random(seed)
+
+    def avg(ds):
+        return sum(sum(d) / len(d) for d in ds) / len(ds)
+
+    boots = sorted(avg([[d[rng.randrange(len(d))] for _ in d] for d in diffs])
+                   for _ in range(n_boot))
+    return (avg(diffs), boots[int(0.025 * n_boot)], boots[int(0.975 * n_boot) - 1])
+
+
 def mcnemar_p(b_only: int, a_only: int) -> float:
     """Exact two-sided McNemar test on the discordant pairs."""
     n = a_only + b_only

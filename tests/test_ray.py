@@ -54,7 +54,8 @@ def test_ray_executor_matches_local_and_resumes(tmp_path, ray_cluster):
     # The same report from either executor.
     a = run_bench("report", str(tmp_path / "local"), check=True).stdout
     b = run_bench("report", str(tmp_path / "ray"), check=True).stdout
-    assert a == b
+    assert "| 3 / 3 | 0 | complete |" in b
+    assert a.replace(str(tmp_path / "local"), "RUN") == b.replace(str(tmp_path / "ray"), "RUN")
 
 
 def test_fingerprint_mismatch_is_refused():

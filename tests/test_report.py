@@ -21,9 +21,11 @@ def row(policy, suite, seed, success, status="ok", dimension="clean", key=None, 
 row.n = 0
 
 
-def write(tmp_path, rows, name="run"):
+def write(tmp_path, rows, name="run", manifest=None):
     d = tmp_path / name
-    d.mkdir()
+    d.mkdir(parents=True)
+    if manifest is not None:
+        (d / "manifest.json").write_text(json.dumps(manifest))
     with open(d / "episodes.csv", "w") as f:
         f.write(",".join(COLUMNS) + "\n")
         for r in rows:
@@ -118,3 +120,122 @@ def test_compare_known_answer(tmp_path):
 
     with pytest.raises(BenchError, match="no ok rows for policy 'C'"):
         report.render([d], compare=("A", "C"))
+
+
+def manifest(n_planned, policy="p", **config):
+    return {"n_planned": n_planned, "config": {"policy": policy, "policy_config": {},
+                                               "protocol": "openpi", "max_steps": None,
+                                               "image_size": 256, "seeds": [42], **config},
+            "fingerprint": {"mujoco": "3.3.2", "renderer": "egl"}}
+
+
+def test_unfinished_run_is_marked_provisional_everywhere(tmp_path):
+    rows = [row("p", "libero_goal", 42, 1, dimension=d, plus=True) for d in report.PLUS_COLS]
+    d = write(tmp_path, rows, manifest=manifest(20060, suite="libero_plus"))
+    md = report.render([d], reference="paper")
+    assert "/run | p | libero_plus | 42 | 7 / 20060 | 0 | **incomplete** (\u2020) |" in md
+    assert "| p | 100.00\u2020 | 100.00\u2020 |" in md and "| 100.00\u2020 | 100.00\u2020 |" in md
+    assert "| p | measured | 100.00\u2020 |" in md  # beside the paper's numbers too
+    assert "provisional" in md
+    recs = json.loads(report.render([d], fmt="json"))
+    avg = [r for r in recs if r["column"] == "Avg."][0]
+    assert avg["rate"] == 1.0 and avg["final"] is False
+    # The same rows as a finished run: no mark, final.
+    (d / "manifest.json").write_text(json.dumps(manifest(7, suite="libero_plus")))
+    md = report.render([d])
+    assert "\u2020" not in md.split("### LIBERO-Plus")[1] and "| 7 / 7 | 0 | complete |" in md
+    recs = json.loads(report.render([d], fmt="json"))
+    assert [r for r in recs if r["column"] == "Avg."][0]["final"] is True
+
+
+def test_runs_that_differ_in_config_are_separate_rows_and_copies_are_refused(tmp_path):
+    from bench.errors import BenchError
+
+    a = [row("p", "libero_spatial", 42, 1, key=f"e{i}") for i in range(4)]
+    b = [row("p", "libero_spatial", 42, 0, key=f"e{i}") for i in range(4)]
+    write(tmp_path, a, "ckA", manifest(4, policy_config={"checkpoint": "/w/a.pt"}))
+    write(tmp_path, b, "ckB", manifest(4, policy_config={"checkpoint": "/w/b.pt"}))
+    md = report.render([tmp_path])
+    assert "| p (checkpoint=a.pt) | 100.0 |" in md and "| p (checkpoint=b.pt) | 0.0 |" in md
+    # Runs that differ only in the step limit share episode keys: still never pooled, and the
+    # path order does not matter.
+    c = tmp_path / "steps"
+    write(c, a, "long", manifest(4, max_steps=400))
+    write(c, b, "short", manifest(4, max_steps=100))
+    for order in ([c / "long", c / "short"], [c / "short", c / "long"]):
+        md = report.render(order)
+        assert "| p (max_steps=100) | 0.0 |" in md and "| p (max_steps=400) | 100.0 |" in md
+    # The same run twice (a copy) would double-count: refused.
+    write(tmp_path, a, "copy_of_ckA", manifest(4, policy_config={"checkpoint": "/w/a.pt"}))
+    with pytest.raises(BenchError, match="is in two run dirs"):
+        report.render([tmp_path / "ckA", tmp_path / "copy_of_ckA"])
+
+
+def test_libero_avg_is_over_the_four_suites_only(tmp_path):
+    rows = [row("p", s, 42, 1) for s in report.LIBERO_COLS] + [row("p", "libero_90", 42, 0)]
+    md = report.render([write(tmp_path, rows)])
+    assert "| Policy | Spatial | Object | Goal | Long | Avg. | LIBERO-90 |" in md
+    assert "| p | 100.0 | 100.0 | 100.0 | 100.0 | 100.0 | 0.0 |" in md
+
+
+def test_perturbed_columns_are_the_runs_perturbation_specs(tmp_path):
+    for name, az, s in (("near", 5, 1), ("far", 60, 0)):
+        rows = [row("p", "libero_spatial", 42, s, dimension="camera") for _ in range(2)]
+        for r in rows:
+            r["variant"] = json.dumps({"camera": {"azimuth": az + 0.1 * row.n}})  # realised
+        write(tmp_path, rows, name, manifest(2, perturb=[["camera", {"azimuth": az}]]))
+    md = report.render([tmp_path])
+    assert "| Policy | Spatial camera:azimuth=5 | Spatial camera:azimuth=60 |" in md
+    assert "| p | 100.0 | 0.0 |" in md
+
+
+def test_detail_says_what_the_interval_is_and_has_no_std_for_one_seed(tmp_path):
+    rows = [row("p", "libero_goal", 42, int(i < 5)) for i in range(20)]
+    md = report.render([write(tmp_path, rows)], detail=True)
+    assert "Wilson 95% of the pooled k/n" in md
+    assert "| p | Goal | s42: 25.0 (5/20) | - (one seed) | 5 / 20 | 11.2-46.9 | 0 |" in md
+
+
+@pytest.mark.parametrize("content, match", [
+    (b"\x89PNG\r\n\x1a\n", "not a UTF-8 episodes file"),
+    (b"episode_key,success,status\nk,1,ok\n", "missing columns"),
+    (None, "has success '' on an ok row"),
+    (b"", "no episode rows yet"),
+])
+def test_bad_files_give_one_line_errors(tmp_path, content, match):
+    from tests.helpers import run_bench
+
+    d = tmp_path / "run"
+    if content is None:
+        r = row("p", "libero_goal", 42, 1)
+        r["success"] = ""
+        write(tmp_path, [r])
+    else:
+        d.mkdir()
+        (d / "episodes.csv").write_bytes(content)
+    p = run_bench("report", str(d))
+    assert p.returncode == 2 and match in p.stderr and "Traceback" not in p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1 and p.stdout == ""
+
+
+def test_compare_mean_over_groups_and_markdown_only(tmp_path):
+    """camera: 100 ties; noise: A wins all 10. Pooled +9.1 pp; the unweighted mean over the two
+    groups (what Avg. compares) +50.0 pp."""
+    from bench.errors import BenchError
+
+    rows = []
+    for dim, n, xa in (("camera", 100, 0), ("noise", 10, 1)):
+        for i in range(n):
+            for pol, s in (("A", xa), ("B", 0)):
+                r = row(pol, "libero_goal", 42, s, dimension=dim, plus=True)
+                r["scene_key"] = f"{dim}{i}"
+                rows.append(r)
+    d = write(tmp_path, rows)
+    md = report.render([d], compare=("A", "B"))
+    assert "| all (pooled) | 110 | 9.1 | 0.0 | +9.1 |" in md
+    assert "| mean over the 2 groups (unweighted, as Avg.) | 110 | 50.0 | 0.0 | +50.0 | " \
+           "[+50.0, +50.0]" in md
+    lo_hi = stats.stratified_bootstrap([[(1, 0), (0, 0)], [(1, 1)]])
+    assert lo_hi[0] == pytest.approx(0.25) and lo_hi[1] <= 0.25 <= lo_hi[2]
+    with pytest.raises(BenchError, match="markdown tables only"):
+        report.render([d], fmt="csv", compare=("A", "B"))

@@ -8,7 +8,7 @@ from bench.results import COLUMNS, RunDir, read_rows
 
 def make_row(i):
     return {"episode_key": f"key{i}", "policy": "p", "suite": "libero_goal", "status": "ok",
-            "success": i % 2, "instruction": 'say "hi", then stop', "steps": 3}
+            "success": i % 2, "instruction": 'say "hi", then stop', "steps": 3, "seed": 42}
 
 
 def test_append_read_roundtrip(tmp_path):
