@@ -11,8 +11,9 @@ Non-obvious behaviours:
   a centre crop: 256x256 -> 224x224 with nothing cropped.
 - The [-1, 1] scaling happens *after* the cast to the model dtype (``x * (2/255) - 1`` in bf16),
   as upstream does, so bf16 inputs carry bf16 rounding (128 -> 0.0078125, not 0.0039).
-- Upstream seeds the noise with 42 on every call (``seed_mode=fixed_per_call``), so repeated trials
-  of one init state are not independent; ``per_episode`` draws one seed stream per episode.
+- Upstream seeds the noise with its run seed (42) on every call (``seed_mode=fixed_per_call``;
+  here the episode's run seed, so ``--seeds 2`` samples with 42, then 43), so repeated trials of
+  one init state are not independent; ``per_episode`` draws one seed stream per episode.
 - ``act`` returns the executed part of the 32-step chunk (``replan_steps`` rows). The wait steps
   and step limits are run by the episode loop from the ``fastwam`` protocol (30 wait steps,
   400/700 steps, replan 10); ``bench run --wait-steps/--replan-steps/--max-steps`` change them
@@ -181,29 +182,35 @@ def gripper_to_env(chunk: np.ndarray, binarize: bool = True) -> np.ndarray:
 class NoiseSeeds:
     """The ``seed`` passed to every model call: fixed (upstream) or one stream per episode.
 
-    Streams are keyed by episode (``obs["episode_key"]``), because a worker may step several
-    episodes in lockstep with one policy; without a key the latest reset's stream is used.
+    ``fixed_per_call`` passes the run's seed (the episode's ``seed``: 42, then 43 with
+    ``--seeds 2``) to every call, as upstream passes its ``cfg.seed``; a ``seed`` policy arg
+    pins one value for every run seed instead. Streams and fixed seeds are keyed by episode
+    (``obs["episode_key"]``), because a worker may step several episodes in lockstep with one
+    policy; without a key the latest reset's is used.
     """
 
     MAX_STREAMS = 64
 
-    def __init__(self, mode: str = "fixed_per_call", seed: int = 42):
-        self.mode, self.seed = mode, int(seed)
-        self._streams: dict[str, np.random.Generator] = {}
-        self._latest = np.random.default_rng(self.seed)
+    def __init__(self, mode: str = "fixed_per_call", seed: int | None = None):
+        self.mode, self.seed = mode, (None if seed is None else int(seed))
+        self._streams: dict[str, tuple[int, np.random.Generator]] = {}
+        base = 42 if self.seed is None else self.seed
+        self._latest = (base, np.random.default_rng(base))
 
     def reset(self, episode: EpisodeInfo) -> None:
-        self._latest = np.random.default_rng(np.random.SeedSequence(
-            [self.seed, episode.seed, episode.task_id, episode.init_state,
-             zlib.crc32(episode.task_suite.encode())]))
+        base = episode.seed if self.seed is None else self.seed
+        self._latest = (base, np.random.default_rng(np.random.SeedSequence(
+            [base, episode.seed, episode.task_id, episode.init_state,
+             zlib.crc32(episode.task_suite.encode())])))
         self._streams[episode.episode_key] = self._latest
         while len(self._streams) > self.MAX_STREAMS:
             self._streams.pop(next(iter(self._streams)))
 
     def next(self, episode_key: str | None = None) -> int:
+        base, stream = self._streams.get(episode_key, self._latest)
         if self.mode == "fixed_per_call":
-            return self.seed
-        return int(self._streams.get(episode_key, self._latest).integers(0, 2**31))
+            return base
+        return int(stream.integers(0, 2**31))
 
 
 # --- configuration ------------------------------------------------------------------------------
@@ -220,7 +227,8 @@ class WamConfig:
     num_inference_steps: int = 10
     wait_steps: int = 30
     num_video_frames: int = 9
-    seed: int = 42
+    #: the noise seed of every call; None: the run's seed (42, 43, ...), as upstream's cfg.seed
+    seed: int | None = None
     seed_mode: str = "fixed_per_call"
     binarize_gripper: bool = True
     rotate: bool = False

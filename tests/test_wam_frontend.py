@@ -167,9 +167,15 @@ def test_prompt_template():
 
 def test_noise_seed_modes():
     ep = EpisodeInfo("k", "libero_spatial", 0, "x", 42, 3)
-    fixed = wam.NoiseSeeds("fixed_per_call", 42)
+    fixed = wam.NoiseSeeds("fixed_per_call")
     fixed.reset(ep)
     assert [fixed.next() for _ in range(3)] == [42, 42, 42]
+    # upstream passes its run seed to every call: the second run seed samples with 43
+    fixed.reset(EpisodeInfo("k43", "libero_spatial", 0, "x", 43, 3))
+    assert [fixed.next("k43"), fixed.next("k"), fixed.next()] == [43, 42, 43]
+    pinned = wam.NoiseSeeds("fixed_per_call", 7)  # --policy-arg seed=7: one value for every run
+    pinned.reset(EpisodeInfo("k43", "libero_spatial", 0, "x", 43, 3))
+    assert pinned.next() == 7
     per = wam.NoiseSeeds("per_episode", 42)
     per.reset(ep)
     a = [per.next() for _ in range(3)]
@@ -266,4 +272,4 @@ def test_protocol_overrides_and_defaults():
     assert FastWAMPolicy.protocol_overrides({"wait_steps": 5, "seed": 1}) == {"wait_steps": 5}
     cfg = wam.WamConfig()
     assert (cfg.horizon, cfg.replan_steps, cfg.num_inference_steps, cfg.wait_steps, cfg.seed,
-            cfg.num_video_frames, cfg.binarize_gripper) == (32, 10, 10, 30, 42, 9, True)
+            cfg.num_video_frames, cfg.binarize_gripper) == (32, 10, 10, 30, None, 9, True)
