@@ -73,7 +73,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--policy", required=True, help=f"one of: {policy_names_help()}")
     r.add_argument("--suite", required=True, help="libero_spatial, libero_object, libero_goal, "
                    "libero_10 (libero_long), libero_90, libero_plus, libero_plus_sweep")
-    r.add_argument("--seeds", type=int, default=1, help="number of seeds (42, 43, ...)")
+    r.add_argument("--seeds", type=int, default=1, help="number of seeds, from the protocol's "
+                   "own (openpi: 7, 8, ...; fastwam: 42, 43, ...)")
     r.add_argument("--seed-list", help="explicit seeds, e.g. 42,43 (overrides --seeds)")
     r.add_argument("--tasks", help="task ids, e.g. 0,3 or 0-4 (libero_plus and "
                    "libero_plus_sweep: the base LIBERO tasks, 0-9 in each suite)")
@@ -147,14 +148,15 @@ def liberoplus_extra(a) -> dict:
 
 
 def cmd_run(a) -> int:
-    from bench.plan import DEFAULT_SEED, RunConfig
+    from bench.plan import RunConfig
     from bench.runner import ExecOptions, run
-    from bench.suites import canonical_suite
+    from bench.suites import canonical_suite, get_protocol
     from policies import policy_class
 
     pcls = policy_class(a.policy)
+    protocol = get_protocol(a.protocol or pcls.protocol)
     seeds = int_list(a.seed_list, "--seed-list") if a.seed_list else tuple(
-        DEFAULT_SEED + i for i in range(a.seeds))
+        protocol.seed + i for i in range(a.seeds))
     if a.seeds < 1:
         raise BenchError(f"--seeds must be >= 1, got {a.seeds}")
     if a.workers < 1:

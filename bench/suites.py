@@ -32,6 +32,8 @@ class Protocol:
     max_steps: dict
     wait_steps: int
     replan_steps: int
+    #: the first run seed (``--seeds N`` runs seed, seed + 1, ...)
+    seed: int = 42
 
     def limit(self, task_suite: str) -> int:
         return self.max_steps[task_suite]
@@ -44,6 +46,7 @@ PROTOCOLS = {
          "libero_10": 520, "libero_90": 400},
         wait_steps=10,
         replan_steps=5,
+        seed=7,  # openpi's examples/libero/main.py
     ),
     "fastwam": Protocol(
         "fastwam",
@@ -51,6 +54,7 @@ PROTOCOLS = {
          "libero_10": 700, "libero_90": 700},
         wait_steps=30,
         replan_steps=10,
+        seed=42,  # Fast-WAM / DreamWAM eval configs
     ),
 }
 

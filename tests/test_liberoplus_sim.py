@@ -19,7 +19,7 @@ def test_official_sample_two_seeds_report_compare_reference(tmp_path):
     assert len(rs) == 14 and all(r["status"] == "ok" for r in rs)
     assert sorted({r["dimension"] for r in rs}) == sorted(
         ["camera", "robot", "language", "light", "background", "noise", "layout"])
-    assert {r["seed"] for r in rs} == {"42", "43"}
+    assert {r["seed"] for r in rs} == {"7", "8"}  # the openpi protocol's seeds
     for r in rs:
         assert r["fidelity"] == ("substitute" if r["dimension"] in ("light", "background") or
                                  "_add_" in r["task_name"] else "exact")
