@@ -28,7 +28,9 @@ restores before the next reset.
 from __future__ import annotations
 
 import functools
+import json
 import re
+from pathlib import Path
 
 import numpy as np
 
@@ -62,6 +64,12 @@ def scene_type(bddl_file: str) -> str:
         return "tabletop"
     m = re.search(r"\(problem\s+(\S+?)\)", text, re.IGNORECASE)
     name = (m.group(1) if m else "").lower()
+    if name.startswith("bench_plus_"):  # an assets.zip scene (bench.liberoplus_assets.prepare)
+        try:  # its own class name says nothing: the sidecar names the LIBERO base class
+            desc = json.loads((Path(bddl_file).parent / "problem.json").read_text())
+            name = str(desc.get("base") or desc.get("upstream_class") or "").lower()
+        except (OSError, ValueError):
+            pass
     for key in ("floor", "living_room", "study", "kitchen"):
         if key in name:
             return key

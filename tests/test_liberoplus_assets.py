@@ -239,6 +239,10 @@ def test_floor_style_variant_registers_upstream_style(tmp_path):
     assert desc["styles"] == {"floor": ["CarbonFiber001_COL_6K", "CarbonFiber001_COL_6K.png"]}
     assert desc["scene_xml_rel"] == "scenes/libero_floor_base_style.xml"
     assert prepare(str(tmp_path), "libero_object", name) == bddl  # content-hashed, reused
+    from perturbations.camera import scene_type
+
+    # the camera's nominal pose is the floor scene's, as upstream's floor class sets it
+    assert scene_type(desc["source_bddl"]) == scene_type(bddl) == "floor"
     configure_libero()
     ensure_registered(bddl)
     from libero.libero.envs import TASK_MAPPING
