@@ -242,6 +242,10 @@ def plan(cfg) -> list:
     from bench.spec import EpisodeSpec
     from bench.suites import suite_tasks
 
+    if cfg.perturb:
+        raise BenchError(f"--perturb does not apply to --suite {cfg.suite}: its variants carry "
+                         "their own perturbations; use --perturb with a LIBERO suite, or "
+                         "--dimensions to choose this sweep's")
     if cfg.suite == "libero_plus_sweep":
         return sweep_plan(cfg)
     extra = cfg.extra

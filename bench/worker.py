@@ -135,7 +135,8 @@ class Worker:
             if perts:
                 row["variant"] = canonical_json({p.name: r for p, r in perts})
                 levels = [p.level(r) for p, r in perts if p.level(r) is not None]
-                row["level"] = max(levels) if levels else spec.level
+                if spec.suite != "libero_plus":  # official variants keep their difficulty level
+                    row["level"] = max(levels) if levels else spec.level
             if self.video_dir:
                 from bench.video import Recorder
 

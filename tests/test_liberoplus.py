@@ -122,6 +122,12 @@ def test_variant_realisation():
     assert len({s.scene for s in inplace}) == 40
 
 
+def test_perturb_is_refused_for_the_liberoplus_suites():
+    for suite in ("libero_plus", "libero_plus_sweep"):
+        with pytest.raises(BenchError, match="--perturb does not apply"):
+            plan(RunConfig(policy="noop", suite=suite, perturb=(("noise", {"level": 5}),)))
+
+
 def test_tasks_selects_base_tasks_before_the_sample(tmp_path):
     from bench.suites import suite_tasks
 

@@ -24,6 +24,8 @@ def test_official_sample_two_seeds_report_compare_reference(tmp_path):
         assert r["fidelity"] == ("substitute" if r["dimension"] in ("light", "background") or
                                  "_add_" in r["task_name"] else "exact")
         assert '"camera"' in r["variant"]  # every official variant has the upstream camera pose
+        if r["difficulty"]:  # the official difficulty, not a perturbation's own level band
+            assert r["level"] == r["difficulty"], (r["task_name"], r["level"], r["difficulty"])
     rep = run_bench("report", str(tmp_path), "--compare", "random", "noop", "--reference",
                     "paper", check=True).stdout
     assert "| Policy | Cam. | Robot | Lang. | Light | Bg. | Noise | Layout | Avg. | Pooled |" in rep
