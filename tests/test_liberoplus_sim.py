@@ -1,5 +1,7 @@
 """A --sample of the official LIBERO-Plus sweep, end to end on real scenes for two seeds."""
 
+import re
+
 import pytest
 
 from tests.helpers import rows, run_bench
@@ -24,8 +26,9 @@ def test_official_sample_two_seeds_report_compare_reference(tmp_path):
         assert r["fidelity"] == ("substitute" if r["dimension"] in ("light", "background") or
                                  "_add_" in r["task_name"] else "exact")
         assert '"camera"' in r["variant"]  # every official variant has the upstream camera pose
-        if r["difficulty"]:  # the official difficulty, not a perturbation's own level band
-            assert r["level"] == r["difficulty"], (r["task_name"], r["level"], r["difficulty"])
+        # the official difficulty (or layout level), never a perturbation's own level band
+        lay = re.search(r"_level(\d)_sample", r["task_name"])
+        assert r["level"] == (r["difficulty"] or (lay.group(1) if lay else "")), r["task_name"]
     rep = run_bench("report", str(tmp_path), "--compare", "random", "noop", "--reference",
                     "paper", check=True).stdout
     assert "| Policy | Cam. | Robot | Lang. | Light | Bg. | Noise | Layout | Avg. | Pooled |" in rep
