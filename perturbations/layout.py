@@ -3,9 +3,10 @@ and/or distractor objects from LIBERO's own object pool are added (``distractors
 
 Shift (``level`` or ``shift``): every free-jointed object (LIBERO's movable objects; fixtures such
 as cabinets and stoves stay) is moved horizontally in a random direction by
-``mean_shift * U(0.5, 1.5)``, so the mean displacement is ``mean_shift``: by level 1.2 / 2.3 / 3.3 /
-4.4 / 5.5 cm, the mean region-centre shifts of LIBERO-Plus's ``_levelL_sampleS`` variants; or
-``shift`` metres given explicitly. A draw that makes any moved object penetrate another body (beyond
+``mean_shift * U(0.5, 1.5)``, so the mean displacement is ``mean_shift``: by level 2.9 / 3.95 /
+5.0 / 6.05 / 7.1 cm, the 2.9-7.1 cm range of LIBERO-Plus's ``_levelL_sampleS`` variants (PROTOCOL)
+spaced evenly (their BDDLs move region centres by 3.1 / 4.1 / 5.1 / 6.1 / 7.3 cm on average, about
+1 cm a level); or ``shift`` metres given explicitly. A draw that makes any moved object penetrate another body (beyond
 what the init state already had) is redrawn, up to 30 times, then the shifts are halved until it is
 collision-free. The scene is then settled (400 physics steps of 2 ms with the arm held, clock
 restored) before the first observation, so objects rest where they land. Without ``distractors``
@@ -48,7 +49,7 @@ from bench.errors import BenchError, EpisodeError
 from perturbations._util import get_float, get_int, get_level, name_of, qaxis, qmul
 from perturbations.base import Perturbation
 
-MEAN_SHIFT = (0.012, 0.023, 0.033, 0.044, 0.055)  # metres, by level
+MEAN_SHIFT = (0.029, 0.0395, 0.050, 0.0605, 0.071)  # metres, by level
 SETTLE_STEPS = 400
 TOL = 2e-3  # metres of penetration that count as a collision
 #: LIBERO's small graspable grocery objects (hope_objects), every one built and settled in a test

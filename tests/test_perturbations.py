@@ -177,7 +177,7 @@ def test_layout_displacement_grows_with_level_settled_collision_free(env, init, 
         assert _penetrations(env.model, env.data, bodies) == 0
         assert np.abs(env.data.qvel[9:]).max() < 0.05  # at rest before the first observation
     assert all(a < b for a, b in zip(eff, eff[1:])), eff
-    assert 0.02 < eff[-1] < 0.09  # level 5: mean 5.5 cm before settling
+    assert 0.04 < eff[-1] < 0.10  # level 5: mean 7.1 cm before settling
 
 
 def test_no_leak_between_episodes(env, init, clean):
