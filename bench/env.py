@@ -183,7 +183,7 @@ class LiberoEnv:
         self.sim.forward()
         self._env.env._update_observables(force=True)
         self._raw_obs = self._env.env._get_observations()
-        self._frame_rng = np.random.default_rng(seed)
+        self._frame_rng = np.random.default_rng(options.get("frame_seed", seed))
         self._frames, self._frames_stale = None, False
         return self._obs(), {"instruction": self._instruction}
 

@@ -51,7 +51,10 @@ def episode_steps(env, policy, spec, init_state, perturbations=(), recorder=None
     t0 = time.perf_counter()
     obs, info = _phase("reset", env.reset, spec.seed,
                        {"init_state": init_state, "perturbations": perturbations,
-                        "instruction": spec.instruction})
+                        "instruction": spec.instruction,
+                        # image noise draws: a function of the scene (variant and seed), so
+                        # variants that share a seed do not share one corruption stream
+                        "frame_seed": [int(spec.scene_key, 16) % 2**63, 0x6672616D]})
     instruction = info["instruction"]
     _phase("policy", policy.reset, EpisodeInfo(spec.episode_key, spec.task_suite, spec.task_id,
                                                instruction, spec.seed, spec.init_state))

@@ -202,3 +202,17 @@ def test_no_leak_between_episodes(env, init, clean):
     assert np.array_equal(env.model.tex_data, tex)
     robot = env.robosuite_env.robots[0]
     np.testing.assert_array_equal(robot.init_qpos, robot.robot_model.init_qpos)
+
+
+def test_noise_draws_follow_the_frame_seed(env, init):
+    """The image-noise stream is seeded per scene (the episode passes one derived from its
+    scene_key), so two variants that share a run seed do not share one corruption."""
+    perts = make("noise", kind="glass_blur", level=3)
+
+    def frame(frame_seed):
+        env.reset(seed=42, options={"init_state": init, "perturbations": list(perts),
+                                    "frame_seed": frame_seed})
+        return env.images()["agentview"]
+
+    a, b = frame([1, 2]), frame([1, 3])
+    assert np.array_equal(a, frame([1, 2])) and not np.array_equal(a, b)
