@@ -50,13 +50,18 @@ def int_list(text: str, what: str) -> tuple[int, ...]:
         out = []
         for part in text.split(","):
             if "-" in part.strip()[1:]:
-                a, b = part.split("-", 1)
-                out.extend(range(int(a), int(b) + 1))
+                a, b = (int(x) for x in part.split("-", 1))
+                if a > b:
+                    raise BenchError(f"{what}: the range {part.strip()!r} is empty; write it low-high")
+                out.extend(range(a, b + 1))
             else:
                 out.append(int(part))
-        return tuple(out)
     except ValueError:
         raise BenchError(f"{what} must be comma-separated integers (or ranges a-b), got {text!r}") from None
+    dup = sorted({x for x in out if out.count(x) > 1})
+    if dup:
+        raise BenchError(f"{what} lists {', '.join(map(str, dup))} more than once: {text!r}")
+    return tuple(out)
 
 
 def policy_names_help() -> str:
@@ -141,10 +146,25 @@ def _add_liberoplus_args(p) -> None:
     p.add_argument("--episodes-per-level", type=int, default=1)
 
 
-def liberoplus_extra(a) -> dict:
-    keys = ("dimensions", "task_suites", "difficulty", "limit", "sample", "classification",
-            "liberoplus_assets", "prompt_source", "levels", "episodes_per_level")
-    return {k: getattr(a, k) for k in keys if getattr(a, k, None) not in (None, "clean")}
+#: which suites read each LIBERO-Plus option (any other suite refuses it)
+PLUS_OPTIONS = {"dimensions": ("libero_plus", "libero_plus_sweep"),
+                "task_suites": ("libero_plus", "libero_plus_sweep"),
+                "difficulty": ("libero_plus",), "limit": ("libero_plus",),
+                "sample": ("libero_plus",), "classification": ("libero_plus",),
+                "liberoplus_assets": ("libero_plus",), "prompt_source": ("libero_plus",),
+                "levels": ("libero_plus_sweep",), "episodes_per_level": ("libero_plus_sweep",)}
+PLUS_DEFAULTS = {"prompt_source": "clean", "episodes_per_level": 1}
+
+
+def liberoplus_extra(a, suite: str | None = None) -> dict:
+    """The LIBERO-Plus options given; with ``suite``, one that suite does not read is an error."""
+    out = {k: getattr(a, k) for k in PLUS_OPTIONS if getattr(a, k, None) not in (None, "clean")}
+    if suite is not None:
+        for k, suites in PLUS_OPTIONS.items():
+            if k in out and suite not in suites and out[k] != PLUS_DEFAULTS.get(k):
+                raise BenchError(f"--{k.replace('_', '-')} applies to --suite "
+                                 f"{' or '.join(suites)} only, not {suite}; drop it")
+    return out
 
 
 def cmd_run(a) -> int:
@@ -178,8 +198,9 @@ def cmd_run(a) -> int:
         max_steps=a.max_steps,
         wait_steps=a.wait_steps if a.wait_steps is not None else ov.get("wait_steps"),
         replan_steps=a.replan_steps if a.replan_steps is not None else ov.get("replan_steps"),
-        image_size=a.image_size or pcls.image_size,
-        perturb=tuple(parse_perturb(p) for p in a.perturb), extra=liberoplus_extra(a))
+        image_size=pcls.image_size if a.image_size is None else a.image_size,
+        perturb=tuple(parse_perturb(p) for p in a.perturb),
+        extra=liberoplus_extra(a, canonical_suite(a.suite)))
     out = a.out or (f"results/{a.policy}_{cfg.suite}_"
                     f"{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}")
     shard = None

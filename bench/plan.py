@@ -71,6 +71,11 @@ def perturbation_fields(perturb: tuple) -> dict:
 
     if not perturb:
         return {"dimension": "clean", "variant": {}, "level": None}
+    names = [n for n, _ in perturb]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise BenchError(f"--perturb {', '.join(dup)} given more than once; give each "
+                         "perturbation once, with all its keys (name:k=v,k2=v2)")
     dims, levels = [], []
     for name, params in perturb:
         cls = PERTURBATIONS.get(name)

@@ -36,7 +36,8 @@ LIBERO_COLS = ["libero_spatial", "libero_object", "libero_goal", "libero_10"]
 PLUS_COLS = ["camera", "robot", "language", "light", "background", "noise", "layout"]
 PLUS_NAMES = {"camera": "Cam.", "robot": "Robot", "language": "Lang.", "light": "Light",
               "background": "Bg.", "noise": "Noise", "layout": "Layout"}
-#: manifest config fields that change a policy's results; runs differing in them never pool
+#: manifest config fields that change a policy's results (with LIBERO-Plus's prompt source and
+#: whether upstream assets were used); runs differing in them never pool
 IDENTITY_KEYS = ("policy", "policy_config", "protocol", "max_steps", "wait_steps", "replan_steps",
                  "image_size")
 PARTIAL = "\u2020"  # dagger
@@ -68,7 +69,10 @@ class Run:
         if self.manifest is None:
             return None
         c = self.config
+        extra = c.get("extra") or {}
         return {**{k: c.get(k) for k in IDENTITY_KEYS},
+                "prompt_source": extra.get("prompt_source", "clean"),
+                "liberoplus_assets": bool(extra.get("liberoplus_assets")),
                 **{f"versions.{k}": v for k, v in (self.manifest.get("fingerprint") or {}).items()}}
 
 

@@ -5,7 +5,9 @@ Guarantees:
   crash leaves at most one torn last line. Opening a run dir detects a torn line (no final
   newline), moves it to ``episodes.csv.torn`` with a message, and never reads it as data.
 - Rows are never rewritten. A key normally has one row; ``--retry-errors`` appends a newer row
-  for a key whose row is an error, and readers take the latest row per key.
+  for a key whose row is an error, and readers take the latest row per key (an ok row is never
+  superseded by an error row, whatever order the files are read in).
+- A cell never holds a line break (one row is one line), so a torn write is always detected.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from importlib import metadata
 from pathlib import Path
 
 from bench.errors import BenchError, SpecMismatch
+from bench.spec import canonical_json
 
 COLUMNS = [
     "episode_key", "policy", "suite", "task_suite", "task_id", "task_name", "instruction",
@@ -60,6 +63,9 @@ def _cell(v):
         return ""
     if isinstance(v, float):
         return repr(round(v, 6))
+    if isinstance(v, str) and ("\n" in v or "\r" in v):
+        # one row is one line, so a torn write is always a line without its newline
+        return " ".join(v.splitlines())
     return v
 
 
@@ -137,9 +143,15 @@ def _bad_field(r: dict) -> str:
 
 
 def latest_by_key(rows: list[dict]) -> dict[str, dict]:
+    """The row that stands for each key: the latest, except that an ok row is never superseded
+    by an error row. A retry (``--retry-errors``) only ever follows an error, so this is the
+    latest row in every run the harness writes, whatever order a run dir's files are read in
+    (a retry after a sharded run lands in episodes.csv, which sorts before the shard files)."""
     out: dict[str, dict] = {}
     for r in rows:
-        out[r["episode_key"]] = r
+        old = out.get(r["episode_key"])
+        if old is None or r["status"] == "ok" or old["status"] != "ok":
+            out[r["episode_key"]] = r
     return out
 
 
@@ -154,13 +166,27 @@ class RunDir:
         self.errors_path = self.path / f"attempts{suffix}.csv"
         self._lock_path = self.path / f".lock{suffix}"
         self._lock_fds: list[int] = []
+        self.created = False  # open() made the directory
 
     def open(self, config: dict, manifest_extra: dict) -> dict[str, dict]:
         """Lock, check or write the manifest, repair a torn line; return existing rows by key."""
         if self.path.exists() and not self.path.is_dir():
             raise BenchError(f"--out {self.path} exists and is not a directory; choose another path")
-        self.path.mkdir(parents=True, exist_ok=True)
+        try:
+            self.created = not self.path.exists()
+            self.path.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise BenchError(f"--out {self.path} cannot be created ({e.strerror}); choose another "
+                             "path") from None
         self._lock()
+        if self.shard:
+            n = self.shard.split("of")[1]
+            other = sorted(p.name for p in self.path.glob("episodes.shard*of*.csv")
+                           if p.name.rsplit("of", 1)[1] != f"{n}.csv")
+            if other:
+                self.close()
+                raise BenchError(f"{self.path} holds shards of another split ({', '.join(other)}); "
+                                 f"--shard I/N must use the same N for every shard of a run")
         try:
             return self._open_locked(config, manifest_extra)
         except BaseException:
@@ -175,28 +201,33 @@ class RunDir:
             except (json.JSONDecodeError, UnicodeDecodeError):
                 raise BenchError(f"{mpath} is corrupt (not JSON); move the run dir aside or "
                                  "choose another --out") from None
-            if old.get("config") != config:
-                diff = sorted(k for k in set(old.get("config", {})) | set(config)
-                              if old.get("config", {}).get(k) != config.get(k))
+            old_fp, new_fp = old.get("fingerprint") or {}, manifest_extra.get("fingerprint") or {}
+            shared = sorted(set(old_fp) & set(new_fp))  # a newer harness may record more keys
+            fp_diff = {k: (old_fp[k], new_fp[k]) for k in shared if old_fp[k] != new_fp[k]}
+            same = canonical_json(old.get("config")) == canonical_json(config)
+            if (not same or fp_diff) and not self.shard and not self._has_rows():
+                # a start that failed before any episode (a bad policy arg, say): nothing to
+                # keep, and the whole-run lock says no one else is writing here
+                print(f"note: {self.path} holds no episode yet; its manifest is replaced by this "
+                      "run's", file=sys.stderr)
+                self._write_manifest(config, manifest_extra)
+            elif not same:
+                oc = old.get("config") or {}
+                diff = sorted(k for k in set(oc) | set(config)
+                              if canonical_json(oc.get(k)) != canonical_json(config.get(k)))
                 raise SpecMismatch(
                     f"{self.path} holds a run with a different config (differs in: "
                     f"{', '.join(diff)}); rerun with the same options to resume, or pass a new --out")
-            old_fp, new_fp = old.get("fingerprint"), manifest_extra.get("fingerprint")
-            if old_fp and new_fp and old_fp != new_fp:
-                diff = {k: (old_fp.get(k), new_fp.get(k)) for k in sorted(set(old_fp) | set(new_fp))
-                        if old_fp.get(k) != new_fp.get(k)}
+            elif fp_diff:
                 raise SpecMismatch(
-                    f"{self.path} was written in another environment (run dir vs now: {diff}); "
+                    f"{self.path} was written in another environment (run dir vs now: {fp_diff}); "
                     "rows from different versions or renderers must not mix: resume with the "
                     "same environment or pass a new --out")
         elif any(self.path.glob("episodes*.csv")):
             raise BenchError(f"{self.path} has episode rows but no manifest.json; it is not a run "
                              "dir of this harness: choose another --out")
         else:
-            manifest = {"config": config, "created": _now(), **manifest_extra}
-            tmp = mpath.with_suffix(f".tmp{os.getpid()}")
-            tmp.write_text(json.dumps(manifest, indent=2, sort_keys=True, default=str))
-            os.replace(tmp, mpath)
+            self._write_manifest(config, manifest_extra)
         repair_torn(self.csv_path, log=lambda m: print(m, file=sys.stderr))
         repair_torn(self.errors_path, log=lambda m: print(m, file=sys.stderr))
         rows = []
@@ -209,6 +240,36 @@ class RunDir:
         if self._att.tell() == 0:
             self._write(self._att, ",".join(COLUMNS) + "\n")
         return latest_by_key(rows)
+
+    def _write_manifest(self, config: dict, manifest_extra: dict) -> None:
+        mpath = self.path / MANIFEST
+        manifest = {"config": config, "created": _now(), **manifest_extra}
+        tmp = mpath.with_suffix(f".tmp{os.getpid()}")
+        tmp.write_text(json.dumps(manifest, indent=2, sort_keys=True, default=str))
+        os.replace(tmp, mpath)
+
+    def _has_rows(self) -> bool:
+        """Any episode or attempt row (beyond a header line) in any file of this run dir."""
+        for p in [*self.path.glob("episodes*.csv"), *self.path.glob("attempts*.csv"),
+                  *self.path.glob("*.torn")]:
+            with open(p, "rb") as f:
+                if f.read().count(b"\n") > (0 if p.suffix == ".torn" else 1):
+                    return True
+        return False
+
+    def discard_if_unused(self) -> bool:
+        """After a failed start: remove the run dir this run created if it holds no row."""
+        if not self.created or self._has_rows():
+            return False
+        self.close()
+        for p in [self.path / MANIFEST, *self.path.glob("episodes*.csv"),
+                  *self.path.glob("attempts*.csv"), *self.path.glob(".lock*")]:
+            p.unlink(missing_ok=True)
+        try:
+            self.path.rmdir()
+        except OSError:  # something else is in it now: leave it
+            return False
+        return True
 
     def _lock(self) -> None:
         """A whole run holds .lock exclusively; shards hold it shared plus their own exclusively."""

@@ -118,6 +118,9 @@ def run(cfg: RunConfig, opts: ExecOptions) -> Summary:
     manifest["fingerprint"] = fingerprint()
     done = rd.open(cfg.as_dict(), manifest)
     try:
+        if done and not set(done) & set(keys):
+            raise BenchError(f"none of the {len(done)} episodes in {opts.out} belong to this plan "
+                             "(written by another version of the harness?); pass a new --out")
         mine = specs[opts.shard[0]::opts.shard[1]] if opts.shard else specs
         todo = [s for s in mine if s.episode_key not in done
                 or (opts.retry_errors and done[s.episode_key]["status"] != "ok")]
@@ -134,6 +137,10 @@ def run(cfg: RunConfig, opts: ExecOptions) -> Summary:
             LocalExecutor(cfg, opts, rd, summary, backend).run(todo)
         summary.wall_s = time.time() - t0
         return summary
+    except BaseException:
+        if rd.discard_if_unused():  # a start that failed before any episode leaves nothing
+            print(f"{opts.out}: removed (no episode was written)", file=sys.stderr)
+        raise
     finally:
         rd.close()
 

@@ -9,6 +9,8 @@ from __future__ import annotations
 import collections
 import datetime
 import os
+import signal
+import sys
 import time
 import zlib
 
@@ -226,8 +228,25 @@ class Worker:
         self.policy.close()
 
 
+def die_with_parent() -> None:
+    """Linux: have the kernel kill this process when its parent dies (a killed ``bench run``
+    must not leave ~2 GB workers blocked on an inbox no one will write to)."""
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if os.getppid() == 1:  # the parent died before the call above took effect
+        os._exit(1)
+
+
 def worker_main(wid: int, args: dict, inbox, outbox) -> None:
     """Process entry point: build the worker, then answer specs until a None arrives."""
+    die_with_parent()
     os.environ.update(args.get("env", {}))
     try:
         worker = Worker(args["policy"], args["policy_config"], args["protocol"],

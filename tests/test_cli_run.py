@@ -4,6 +4,8 @@ import json
 import os
 import signal
 import subprocess
+import time
+from pathlib import Path
 
 import pytest
 
@@ -82,17 +84,58 @@ def test_kill_9_then_resume_completes_exactly_the_missing(tmp_path):
     (["--episodes-per-task", "60"], "1..50"),
     (["--seeds", "0"], "--seeds"),
     (["--protocol", "nope"], "Unknown protocol"),
+    (["--tasks", "3-1"], "is empty"),
+    (["--tasks", "0,0"], "more than once"),
+    (["--image-size", "0"], "16..1024"),
+    (["--sample", "3"], "--sample applies to --suite libero_plus only"),
+    (["--levels", "1-2"], "--levels applies to --suite libero_plus_sweep only"),
+    (["--suite", "libero_plus", "--perturb", "noise:level=5"], "--perturb does not apply"),
 ])
 def test_bad_input_is_one_line(tmp_path, args, msg):
     base = {"--policy": "random", "--suite": "libero_spatial", "--tasks": "0"}
     for k, v in zip(args[::2], args[1::2]):
         base[k] = v
     flat = [x for kv in base.items() for x in kv]
-    p = run_bench("run", *flat, "--out", str(tmp_path / "r"), *FAST)
+    p = run_bench("run", *FAST, *flat, "--out", str(tmp_path / "r"))
     assert p.returncode == 2, p.stderr
     err = [ln for ln in p.stderr.splitlines() if ln.startswith("error:")]
     assert len(err) == 1 and msg in err[0] and "Traceback" not in p.stderr
     assert not (tmp_path / "r" / "episodes.csv").exists()
+
+
+def test_killing_the_parent_alone_takes_its_workers_with_it(tmp_path):
+    out = tmp_path / "run"
+    args = ["run", "--policy", "random", "--suite", "libero_spatial", "--tasks", "0",
+            "--episodes-per-task", "5", "--out", str(out), "--image-size", "64", "--max-steps",
+            "30", "--wait-steps", "2", "--quiet"]
+    proc = subprocess.Popen(bench_cmd(*args), cwd=ROOT, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    wait_for_rows(out, 1)
+
+    def children():
+        kids = Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()
+        return [int(k) for k in kids]
+
+    workers = [k for k in children()
+               if "spawn_main" in Path(f"/proc/{k}/cmdline").read_text()]
+    assert workers
+    os.kill(proc.pid, signal.SIGKILL)  # the parent only, not its process group
+    proc.wait()
+    deadline = time.time() + 30
+    while time.time() < deadline and any(Path(f"/proc/{w}").exists() for w in workers):
+        time.sleep(0.2)
+    alive = [w for w in workers if Path(f"/proc/{w}").exists()
+             and "spawn_main" in Path(f"/proc/{w}/cmdline").read_text()]
+    assert not alive
+
+
+def test_a_start_that_fails_before_any_episode_leaves_no_run_dir(tmp_path):
+    """dreamwam's package is not installed here: the worker cannot load the policy."""
+    out = tmp_path / "r"
+    p = run_bench("run", "--policy", "dreamwam", "--suite", "libero_spatial", "--tasks", "0",
+                  "--episodes-per-task", "1", "--out", str(out), *FAST)
+    assert p.returncode == 2 and "needs the 'dreamwam' package" in p.stderr
+    assert "Traceback" not in p.stderr and not out.exists()
 
 
 def test_video_one_mp4_per_episode_named_by_outcome(tmp_path):

@@ -331,3 +331,12 @@ def test_language_rewrites_are_deterministic_and_grow_with_level():
         p = LanguagePerturbation(kind=kind)
         assert p.instruction("open the top drawer of the cabinet",
                              p.sample(np.random.default_rng(0))) != "open the top drawer of the cabinet"
+
+
+def test_a_perturbation_given_twice_is_refused():
+    """Rows record one variant per perturbation name, so a second spec would be untraceable."""
+    from bench.errors import BenchError
+    from bench.plan import perturbation_fields
+
+    with pytest.raises(BenchError, match="camera given more than once"):
+        perturbation_fields((("camera", {"level": 1}), ("camera", {"level": 3})))

@@ -78,9 +78,82 @@ def test_other_environment_is_refused(tmp_path):
     fp = {"mujoco": "3.3.2", "renderer": "egl"}
     rd = RunDir(tmp_path / "r")
     rd.open({"a": 1}, {"fingerprint": fp})
+    rd.append(make_row(0))
     rd.close()
     with pytest.raises(SpecMismatch, match="another environment.*renderer"):
         RunDir(tmp_path / "r").open({"a": 1}, {"fingerprint": {**fp, "renderer": "osmesa"}})
     rd = RunDir(tmp_path / "r")
     rd.open({"a": 1}, {"fingerprint": dict(fp)})
     rd.close()
+
+
+def test_a_value_spelled_differently_is_another_config(tmp_path):
+    """1 and 1.0 hash to different episode keys, so a resume must not take one for the other
+    (it would rerun the whole plan into the same dir)."""
+    rd = RunDir(tmp_path / "r")
+    rd.open({"policy_config": {"scale": 1}}, {})
+    rd.append(make_row(0))
+    rd.close()
+    with pytest.raises(SpecMismatch, match="differs in: policy_config"):
+        RunDir(tmp_path / "r").open({"policy_config": {"scale": 1.0}}, {})
+
+
+def test_a_failed_start_leaves_nothing_that_blocks_the_next(tmp_path, capsys):
+    import json
+
+    rd = RunDir(tmp_path / "r")
+    rd.open({"policy_config": {"scale": 5}}, {})  # the policy then fails to load
+    rd.close()
+    rd = RunDir(tmp_path / "r")
+    assert rd.open({"policy_config": {"scale": 0.5}}, {}) == {}  # not "a different config"
+    assert "holds no episode yet" in capsys.readouterr().err
+    assert json.loads((tmp_path / "r" / "manifest.json").read_text())["config"] == {
+        "policy_config": {"scale": 0.5}}
+    rd.append(make_row(0))
+    assert not rd.discard_if_unused()  # a row: kept
+    rd.close()
+    fresh = RunDir(tmp_path / "new")
+    fresh.open({"a": 1}, {})
+    assert fresh.discard_if_unused() and not (tmp_path / "new").exists()
+    old = RunDir(tmp_path / "r")  # existed before: never removed
+    old.open({"policy_config": {"scale": 0.5}}, {})
+    assert not old.discard_if_unused() and (tmp_path / "r" / "episodes.csv").is_file()
+
+
+def test_an_ok_row_is_never_superseded_by_an_error_row():
+    from bench.results import latest_by_key
+
+    err = {"episode_key": "k", "status": "error"}
+    ok = {"episode_key": "k", "status": "ok"}
+    err2 = {"episode_key": "k", "status": "error", "attempt": 2}
+    assert latest_by_key([err, ok])["k"] is ok and latest_by_key([ok, err])["k"] is ok
+    assert latest_by_key([err, err2])["k"] is err2
+
+
+def test_a_line_break_in_a_cell_stays_on_one_line(tmp_path):
+    rd = RunDir(tmp_path / "r")
+    rd.open({"a": 1}, {})
+    rd.append({**make_row(0), "status": "error", "success": "",
+               "error": "policy: connection lost\nretry later\r\n"})
+    rd.close()
+    text = (tmp_path / "r" / "episodes.csv").read_text()
+    assert text.count("\n") == 2 and "connection lost retry later" in text
+    assert read_rows(tmp_path / "r" / "episodes.csv")[0]["status"] == "error"
+
+
+def test_shards_of_another_split_are_refused(tmp_path):
+    a = RunDir(tmp_path / "r", shard="shard0of2")
+    a.open({"a": 1}, {})
+    a.append(make_row(0))
+    a.close()
+    with pytest.raises(BenchError, match="shards of another split"):
+        RunDir(tmp_path / "r", shard="shard0of3").open({"a": 1}, {})
+    b = RunDir(tmp_path / "r", shard="shard1of2")
+    b.open({"a": 1}, {})
+    b.close()
+
+
+def test_out_that_cannot_be_created_is_one_line(tmp_path):
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(BenchError, match="cannot be created"):
+        RunDir(tmp_path / "file" / "sub").open({"a": 1}, {})
