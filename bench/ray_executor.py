@@ -161,6 +161,8 @@ class RayExecutor(LocalExecutor):
         except BenchError:
             self.ray.kill(actor)
             raise
+        except self.ray.exceptions.RayActorError as e:  # its __init__ raised: say why, in a line
+            raise BenchError(startup_error(str(e))) from None
         self.actors[wid] = actor
         self._state = getattr(self, "_state", {})
         self._state[wid] = {"scene": None, "since": None}
@@ -201,6 +203,19 @@ class RayExecutor(LocalExecutor):
             self.spawn_actor(mine)
         print(f"warning: replaced Ray worker {wid}: {reason}", file=sys.stderr)
         return settled
+
+
+def startup_error(text: str) -> str:
+    """The one line that says why a Ray env actor could not start (Ray wraps the traceback)."""
+    import re
+
+    for line in reversed(text.splitlines()):
+        m = re.match(r"\s*(?:bench\.errors\.)?(?:BenchError|DependencyNotInstalled|SpecMismatch)"
+                     r": (.+)", line)
+        if m:
+            return m.group(1)
+    last = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    return f"a Ray worker could not start: {last[-1] if last else 'no reason given'}"
 
 
 def run_ray(cfg, opts, todo, rd, summary, backend) -> None:

@@ -58,6 +58,16 @@ def test_ray_executor_matches_local_and_resumes(tmp_path, ray_cluster):
     assert a.replace(str(tmp_path / "local"), "RUN") == b.replace(str(tmp_path / "ray"), "RUN")
 
 
+def test_a_worker_that_cannot_start_is_one_line(tmp_path, ray_cluster):
+    out = tmp_path / "r"
+    p = run_bench("run", "--policy", "random", "--policy-arg", "scale=5", "--suite",
+                  "libero_goal", "--tasks", "2", "--episodes-per-task", "1", *FAST, "--out",
+                  str(out), "--executor", "ray", "--ray-address", ray_cluster, timeout=600)
+    err = [ln for ln in p.stderr.splitlines() if ln.startswith("error:")]
+    assert p.returncode == 2 and "Traceback" not in p.stderr and not out.exists()
+    assert err == ["error: Bad config for policy 'random': scale must be in (0, 1], got 5"]
+
+
 def test_fingerprint_mismatch_is_refused():
     from bench.ray_executor import check_fingerprint, fingerprint
 
