@@ -113,6 +113,7 @@ class RayExecutor(LocalExecutor):
             raise BenchError("--executor ray needs Ray: pip install 'ray[default]'") from None
         if not ray.is_initialized():
             if self.opts.ray_address:
+                check_reachable(self.opts.ray_address)
                 ray.init(address=self.opts.ray_address, log_to_driver=False)
             else:
                 ray.init(num_cpus=max(1, self.opts.workers), include_dashboard=False,
@@ -203,6 +204,22 @@ class RayExecutor(LocalExecutor):
             self.spawn_actor(mine)
         print(f"warning: replaced Ray worker {wid}: {reason}", file=sys.stderr)
         return settled
+
+
+def check_reachable(address: str, timeout: float = 10.0) -> None:
+    """Fail in seconds, not minutes of Ray's retries, when HOST:PORT does not answer."""
+    import socket
+
+    hostport = address.split("://", 1)[-1]
+    host, sep, port = hostport.rpartition(":")
+    if not sep or not port.isdigit():
+        return  # "auto" and other forms: Ray resolves them
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout).close()
+    except OSError as e:
+        raise BenchError(f"--ray-address {address}: nothing answers there ({e.strerror or e}); "
+                         "start the head with `ray start --head --port=PORT` or fix the "
+                         "address") from None
 
 
 def startup_error(text: str) -> str:

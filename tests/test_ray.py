@@ -68,6 +68,14 @@ def test_a_worker_that_cannot_start_is_one_line(tmp_path, ray_cluster):
     assert err == ["error: Bad config for policy 'random': scale must be in (0, 1], got 5"]
 
 
+def test_an_address_where_nothing_answers_fails_fast(tmp_path):
+    p = run_bench("run", "--policy", "random", "--suite", "libero_goal", "--tasks", "2",
+                  "--episodes-per-task", "1", *FAST, "--out", str(tmp_path / "r"), "--executor",
+                  "ray", "--ray-address", f"127.0.0.1:{free_port()}", timeout=60)
+    assert p.returncode == 2 and "nothing answers there" in p.stderr
+    assert "Traceback" not in p.stderr and not (tmp_path / "r").exists()
+
+
 def test_fingerprint_mismatch_is_refused():
     from bench.ray_executor import check_fingerprint, fingerprint
 
