@@ -55,6 +55,11 @@ def _actor_classes(ray):
         def fingerprint(self):
             return fingerprint()
 
+        def policy_identity(self):
+            from bench.worker import policy_identity
+
+            return policy_identity(self.worker.policy)
+
         def run_batch(self, items):
             from bench.spec import EpisodeSpec
 
@@ -98,6 +103,9 @@ class ActorPolicy:
 
     def act_batch(self, observations):
         return self._call("act_batch", observations)
+
+    def metadata(self):
+        return self._call("metadata")
 
     def close(self):
         pass
@@ -159,6 +167,7 @@ class RayExecutor(LocalExecutor):
         actor = self.EnvActor.options(num_cpus=1).remote(self.args, wid, pol)
         try:
             check_fingerprint(mine, self.ray.get(actor.fingerprint.remote()))
+            self.rd.check_policy(self.ray.get(actor.policy_identity.remote()))
         except BenchError:
             self.ray.kill(actor)
             raise

@@ -271,6 +271,7 @@ class LocalExecutor:
         if w is None:
             return 0
         if kind == "ready":
+            self.rd.check_policy(payload["policy"])  # the same policy as the rows already here
             w["ready"] = True
         elif kind == "fatal":
             raise BenchError(payload)

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import collections
 import datetime
+import hashlib
+import json
 import os
 import signal
 import sys
@@ -228,6 +230,36 @@ class Worker:
         self.policy.close()
 
 
+def file_fingerprint(path: str) -> dict:
+    """Size and a SHA-256 of a file's first and last MiB: cheap on a 10 GB checkpoint, and a
+    retrained or replaced file at the same path shows (a copy elsewhere does not)."""
+    p = os.path.realpath(path)
+    size = os.path.getsize(p)
+    h = hashlib.sha256()
+    with open(p, "rb") as f:
+        h.update(f.read(1 << 20))
+        if size > 2 << 20:
+            f.seek(-(1 << 20), os.SEEK_END)
+        h.update(f.read(1 << 20))
+    return {"size": size, "sha256_ends": h.hexdigest()[:16]}
+
+
+def policy_identity(policy) -> dict:
+    """What this worker's policy says it is (``metadata()``: config, a remote server's metadata
+    frame, a WAM's checkpoint and stats), with a fingerprint of every file it names; the run dir
+    keeps the first one and refuses another (bench.results.RunDir.check_policy)."""
+    md = policy.metadata() if hasattr(policy, "metadata") else {"class": type(policy).__name__}
+    md = json.loads(canonical_json(md))
+    files = {}
+    for where in (md, md.get("config") or {}):
+        for k, v in where.items():
+            if isinstance(v, str) and v and os.path.isfile(v) and k != "url":
+                files[k] = file_fingerprint(v)
+    if files:
+        md["files"] = files
+    return md
+
+
 def die_with_parent() -> None:
     """Linux: have the kernel kill this process when its parent dies (a killed ``bench run``
     must not leave ~2 GB workers blocked on an inbox no one will write to)."""
@@ -258,7 +290,12 @@ def worker_main(wid: int, args: dict, inbox, outbox) -> None:
     except Exception as e:
         outbox.put(("fatal", wid, f"could not start the policy: {type(e).__name__}: {e}"))
         return
-    outbox.put(("ready", wid, os.getpid()))
+    try:
+        ident = policy_identity(worker.policy)
+    except Exception as e:
+        outbox.put(("fatal", wid, f"could not describe the policy: {type(e).__name__}: {e}"))
+        return
+    outbox.put(("ready", wid, {"pid": os.getpid(), "policy": ident}))
     while True:
         msg = inbox.get()
         if msg is None:

@@ -75,6 +75,7 @@ class DreamWAMPolicy(WamPolicy):
         if not ckpt.is_file():
             raise BenchError(f"{self.name}: checkpoint not found: {ckpt}; pass --checkpoint PATH "
                              f"({WEIGHTS})")
+        self.checkpoint_path = str(ckpt)
         self.use_stats(str(self._find(self.cfg.stats or "configs/libero_stats.json", root)),
                         " (DreamWAM's configs/libero_stats.json)")
         config = load_release_config(self.cfg.upstream_config or f"configs/{self.release}.yaml")

@@ -57,6 +57,7 @@ class FastWAMPolicy(WamPolicy):
         if not ckpt.is_file():
             raise BenchError(f"{self.name}: checkpoint not found: {ckpt}; pass --checkpoint PATH "
                              f"({WEIGHTS})")
+        self.checkpoint_path = str(ckpt)
         stats = self.cfg.stats or default_stats(ckpt)
         self.use_stats(str(stats) if stats else None,
                         f" (the checkpoint's dataset_stats.json; {WEIGHTS})")

@@ -365,7 +365,8 @@ class WamPolicy(Policy):
     def metadata(self) -> dict:
         md = super().metadata()
         md.update(stats_format=self.stats_format, model=type(self.model).__name__,
-                  dtype=str(self.dtype).replace("torch.", ""))
+                  dtype=str(self.dtype).replace("torch.", ""), stats_path=self.stats_path,
+                  checkpoint_path=getattr(self, "checkpoint_path", None))
         return md
 
     def close(self) -> None:

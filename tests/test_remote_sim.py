@@ -77,3 +77,25 @@ def test_lost_connection_restarts_the_episode_cleanly(tmp_path):
     assert rows[0]["steps"] == "10" and state["requests"] == 2  # a fresh episode, 2 chunks of 5
     failed = list(csv.DictReader((tmp_path / "run" / "attempts.csv").open()))
     assert len(failed) == 1 and "lost connection" in failed[0]["error"]
+
+
+@pytest.mark.sim
+def test_another_server_behind_the_same_url_is_refused(tmp_path):
+    """Shard 0 ran against a server of `random`; shard 1 finds `noop` on the same port: its
+    rows would mix two policies under one label, so the run dir refuses them."""
+    out, plan = tmp_path / "run", ("--episodes-per-task", "2")
+    first = ServeProcess("--policy", "random", log=tmp_path / "a.log")
+    try:
+        proc = bench_run(first.url, out, *plan, "--shard", "0/2")
+    finally:
+        first.stop()
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    second = ServeProcess("--policy", "noop", log=tmp_path / "b.log", port=first.port)
+    try:
+        proc = bench_run(first.url, out, *plan, "--shard", "1/2")
+    finally:
+        second.stop()
+    assert proc.returncode == 2 and "written by another policy" in proc.stderr, proc.stderr[-2000:]
+    assert "server" in proc.stderr and "Traceback" not in proc.stderr
+    shard1 = out / "episodes.shard1of2.csv"
+    assert not shard1.exists() or len(shard1.read_text().splitlines()) <= 1

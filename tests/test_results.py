@@ -157,3 +157,23 @@ def test_out_that_cannot_be_created_is_one_line(tmp_path):
     (tmp_path / "file").write_text("x")
     with pytest.raises(BenchError, match="cannot be created"):
         RunDir(tmp_path / "file" / "sub").open({"a": 1}, {})
+
+
+def test_the_policy_identity_is_kept_and_another_refused(tmp_path):
+    from bench.worker import policy_identity
+    from policies.base import Policy
+
+    ckpt = tmp_path / "model.pt"
+    ckpt.write_bytes(b"weights v1" * 1000)
+    pol = Policy(checkpoint=str(ckpt))
+    first = policy_identity(pol)
+    assert first["files"]["checkpoint"]["size"] == 10000
+    rd = RunDir(tmp_path / "r")
+    rd.open({"a": 1}, {})
+    rd.check_policy(first)
+    rd.append(make_row(0))
+    rd.check_policy(policy_identity(pol))  # the same: fine
+    ckpt.write_bytes(b"weights v2" * 1000)  # retrained, same path and size
+    with pytest.raises(SpecMismatch, match="another policy.*differs in: files"):
+        rd.check_policy(policy_identity(pol))
+    rd.close()
