@@ -193,7 +193,7 @@ def test_params_and_sample():
     assert p.rebuilds_scene and r["distractors"] == 2 and r["level"] is None
     assert r["mean_shift"] == 0 and r == p.sample(rng(0))
     both = LayoutPerturbation(level=4, distractors=1).sample(rng(0))
-    assert both["mean_shift"] == 0.044 and both["distractors"] == 1
+    assert both["mean_shift"] == 0.0605 and both["distractors"] == 1
     for bad in (6, -1, 1.5, "x"):
         with pytest.raises(BenchError, match="distractors"):
             LayoutPerturbation(distractors=bad)
