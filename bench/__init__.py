@@ -4,4 +4,7 @@ Importing this package is cheap: it never imports torch, mujoco or LIBERO. Those
 worker that needs them (see ``bench.render`` and ``bench.env``).
 """
 
-__version__ = "0.1.0"
+# Bump it whenever the same config can give other results: it is in every run's fingerprint, so
+# a run dir written by an older harness is refused on resume instead of mixing rows (0.2: layout
+# shifts, per-scene noise draws, the WAMs' per-seed noise seed, openpi's default seed 7).
+__version__ = "0.2.0"

@@ -6,6 +6,7 @@ import collections
 
 from bench import stats
 from bench.errors import BenchError
+from bench.report import label_of
 
 
 def group_of(row: dict) -> str:
@@ -16,16 +17,12 @@ def group_of(row: dict) -> str:
     return f"{row['dimension']} L{row['level']}" if row.get("level") else row["dimension"]
 
 
-def _label(r: dict) -> str:
-    return r.get("_label") or r["policy"]
-
-
 def resolve(rows: list[dict], name: str) -> str:
     """A report label, or a policy name that covers exactly one label."""
-    labels = sorted({_label(r) for r in rows})
+    labels = sorted({label_of(r) for r in rows})
     if name in labels:
         return name
-    matches = sorted({_label(r) for r in rows if r["policy"] == name})
+    matches = sorted({label_of(r) for r in rows if r["policy"] == name})
     if len(matches) == 1:
         return matches[0]
     if matches:
@@ -39,8 +36,8 @@ def pairs(rows: list[dict], a: str, b: str) -> dict[str, list[tuple[int, int]]]:
     a, b = resolve(rows, a), resolve(rows, b)
     by = {a: {}, b: {}}
     for r in rows:
-        if _label(r) in by and r["status"] == "ok":
-            by[_label(r)][r["scene_key"]] = r
+        if label_of(r) in by and r["status"] == "ok":
+            by[label_of(r)][r["scene_key"]] = r
     for p in (a, b):
         if not by[p]:
             raise BenchError(f"--compare: no ok rows for policy {p!r}")

@@ -56,6 +56,7 @@ from functools import lru_cache
 from pathlib import Path
 
 from bench.errors import BenchError
+from bench.results import atomic_write
 
 SIDECAR = "problem.json"
 BASE_CLASSES = ("Libero_Tabletop_Manipulation", "Libero_Floor_Manipulation",
@@ -147,7 +148,7 @@ def problem_defs() -> dict[str, ProblemDef]:
     out = _parse_problems(paths)
     try:
         memo.parent.mkdir(parents=True, exist_ok=True)
-        _write(memo, json.dumps({k: vars(v) for k, v in out.items()}))
+        atomic_write(memo, json.dumps({k: vars(v) for k, v in out.items()}))
     except OSError:
         pass
     return out
@@ -447,24 +448,18 @@ def prepare(assets_dir: str, suite: str, name: str) -> str:
     if (out / SIDECAR).is_file() and bddl.is_file():
         return str(bddl)
     out.mkdir(parents=True, exist_ok=True)
-    _write(out / "scene.xml", scene_xml)
+    atomic_write(out / "scene.xml", scene_xml)
     for k, v in objects.items():
-        _write(out / f"object_{k}.xml", v["xml_text"])
+        atomic_write(out / f"object_{k}.xml", v["xml_text"])
         desc["objects"][k]["xml"] = str(out / f"object_{k}.xml")
     desc.update(problem_class=cls, scene_xml=str(out / "scene.xml"), bddl=bddl.name,
                 source_bddl=str(src))
     new_text, n = re.subn(r"(\(\s*problem\s+)([^\s()]+)", lambda m: m.group(1) + cls, text,
                           count=1)
     assert n == 1
-    _write(bddl, new_text)
-    _write(out / SIDECAR, json.dumps(desc, indent=1, sort_keys=True))  # last: marks it complete
+    atomic_write(bddl, new_text)
+    atomic_write(out / SIDECAR, json.dumps(desc, indent=1, sort_keys=True))  # last: marks it complete
     return str(bddl)
-
-
-def _write(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 @lru_cache(maxsize=1)

@@ -171,7 +171,9 @@ class RayExecutor(LocalExecutor):
         except BenchError:
             self.ray.kill(actor)
             raise
-        except self.ray.exceptions.RayActorError as e:  # its __init__ raised: say why, in a line
+        except (self.ray.exceptions.RayActorError, self.ray.exceptions.RayTaskError) as e:
+            # its __init__ (or describing its policy) raised: say why, in a line
+            self.ray.kill(actor)
             raise BenchError(startup_error(str(e))) from None
         self.actors[wid] = actor
         self._state = getattr(self, "_state", {})

@@ -90,10 +90,12 @@ def _read_manifest(path: Path) -> dict | None:
     return m
 
 
-def _short(v) -> str:
+def _short(v, whole: bool = False) -> str:
+    """A value for a label: a path by its file name (its whole tail with ``whole``)."""
     s = v if isinstance(v, str) else json.dumps(v, sort_keys=True, separators=(",", ":"))
-    s = s.rsplit("/", 1)[-1] if isinstance(v, str) else s  # a path: its file name
-    return s if len(s) <= 32 else s[:29] + "..."
+    if isinstance(v, str) and not whole:
+        s = s.rsplit("/", 1)[-1]
+    return s if len(s) <= 40 else "..." + s[-37:]
 
 
 def _flat(ident: dict) -> dict:
@@ -108,34 +110,51 @@ def _flat(ident: dict) -> dict:
 
 def _labels(runs: list[Run]) -> None:
     """Set row["_label"]: the policy name, plus what differs where one name covers several
-    result-changing configurations."""
-    by_policy: dict[str, dict[str, list[tuple[Run, dict | None]]]] = collections.defaultdict(dict)
+    result-changing configurations. Only fields that every manifest of the name records are
+    compared (an older harness records fewer versions), as a resume compares them."""
+    by_policy: dict[str, list[tuple[Run, dict | None]]] = collections.defaultdict(list)
     for run in runs:
         ident = run.identity()
         for pol in {r["policy"] for r in run.rows}:
-            key = json.dumps(ident, sort_keys=True, default=str)
-            by_policy[pol].setdefault(key, []).append((run, ident))
-    for pol, idents in by_policy.items():
-        flats = {k: (None if v[0][1] is None else _flat(v[0][1])) for k, v in idents.items()}
-        fields = sorted({f for fl in flats.values() if fl for f in fl})
-        differ = [f for f in fields if len({json.dumps((fl or {}).get(f), sort_keys=True,
-                                                       default=str) for fl in flats.values()}) > 1]
-        names = {}
-        for i, (key, fl) in enumerate(sorted(flats.items())):
-            if len(flats) == 1:
+            by_policy[pol].append((run, None if ident is None else _flat(ident)))
+    for pol, members in by_policy.items():
+        flats = [fl for _, fl in members if fl is not None]
+        common = set.intersection(*(set(fl) for fl in flats)) if flats else set()
+        # a config key absent from one manifest is a default there: compare it anyway
+        common |= {f for fl in flats for f in fl if not f.startswith("versions.")}
+
+        def key(fl):
+            return None if fl is None else json.dumps({f: fl.get(f) for f in sorted(common)},
+                                                      sort_keys=True, default=str)
+
+        groups = {key(fl): fl for _, fl in members}
+        known = [fl for k, fl in groups.items() if k is not None]
+        differ = [f for f in sorted(common) if len({json.dumps(fl.get(f), sort_keys=True,
+                                                               default=str) for fl in known}) > 1]
+        names: dict[str | None, str] = {}
+        for i, (k, fl) in enumerate(sorted(groups.items(), key=lambda kv: str(kv[0]))):
+            if len(groups) == 1:
                 name = pol
             elif fl is None:
                 name = f"{pol} (no manifest)"
             else:
-                name = f"{pol} ({', '.join(f'{f}={_short(fl.get(f))}' for f in differ)})"
+                parts = []
+                for f in differ:
+                    short = {_short(o.get(f)) for o in known}
+                    whole = len(short) < len({json.dumps(o.get(f), default=str) for o in known})
+                    parts.append(f"{f}={_short(fl.get(f), whole)}")
+                name = f"{pol} ({', '.join(parts)})" if parts else pol
             if name in names.values():
                 name = f"{name} #{i + 1}"
-            names[key] = name
-        for key, members in idents.items():
-            for run, _ in members:
-                for r in run.rows:
-                    if r["policy"] == pol:
-                        r["_label"] = names[key]
+            names[k] = name
+        for run, fl in members:
+            for r in run.rows:
+                if r["policy"] == pol:
+                    r["_label"] = names[key(fl)]
+
+
+def label_of(row: dict) -> str:
+    return row.get("_label") or row["policy"]
 
 
 def load_runs(paths) -> list[Run]:
@@ -201,7 +220,7 @@ class Table:
         self.partial = collections.defaultdict(set)
 
     def add(self, row: dict, column: str, label: str | None = None) -> None:
-        pol = label or row.get("_label") or row["policy"]
+        pol = label or label_of(row)
         run = row.get("_run")
         if run is not None and run.complete is False:
             self.partial[pol].add(column)
@@ -273,7 +292,7 @@ def build_tables(rows: list[dict], detail: bool = False) -> list[Table]:
     by_level = Table("LIBERO-Plus per level (difficulty, or layout level)", PLUS_COLS, PLUS_NAMES, 2)
     other = Table("Perturbed (per perturbation, suite and level)", [], {}, 1, average=False)
     for r in rows:
-        label = r.get("_label") or r["policy"]
+        label = label_of(r)
         if r["suite"] == "libero_plus":
             plus.add(r, r["dimension"])
             by_suite.add(r, r["dimension"], f"{label} / {r['task_suite']}")
@@ -396,7 +415,7 @@ def detail_md(t: Table) -> str:
 
 
 def errors_md(rows: list[dict]) -> str:
-    errs = collections.Counter((r.get("_label") or r["policy"], r["error"].split(":")[0])
+    errs = collections.Counter((label_of(r), r["error"].split(":")[0])
                                for r in rows if r["status"] != "ok")
     if not errs:
         return ""

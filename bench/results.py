@@ -53,6 +53,14 @@ def versions() -> dict:
     return out
 
 
+def atomic_write(path: Path, text: str) -> None:
+    """Write a whole file or nothing: a temp file beside it, then a rename over it."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
 def format_row(row: dict) -> str:
     buf = io.StringIO()
     csv.writer(buf, lineterminator="\n").writerow([_cell(row.get(c)) for c in COLUMNS])
@@ -151,7 +159,10 @@ def latest_by_key(rows: list[dict]) -> dict[str, dict]:
     out: dict[str, dict] = {}
     for r in rows:
         old = out.get(r["episode_key"])
-        if old is None or r["status"] == "ok" or old["status"] != "ok":
+        if old is None or (r["status"] == "ok" and old["status"] != "ok"):
+            out[r["episode_key"]] = r
+        elif r["status"] == old["status"] and (r.get("finished_at") or "") >= (
+                old.get("finished_at") or ""):  # the later one (file order breaks ties)
             out[r["episode_key"]] = r
     return out
 
@@ -216,9 +227,13 @@ class RunDir:
                 oc = old.get("config") or {}
                 diff = sorted(k for k in set(oc) | set(config)
                               if canonical_json(oc.get(k)) != canonical_json(config.get(k)))
+                hint = (f"; its seeds were {oc.get('seeds')}: pass --seed-list "
+                        f"{','.join(map(str, oc.get('seeds') or []))} (--seeds N starts at the "
+                        "protocol's own seed since 0.2)") if diff == ["seeds"] else ""
                 raise SpecMismatch(
                     f"{self.path} holds a run with a different config (differs in: "
-                    f"{', '.join(diff)}); rerun with the same options to resume, or pass a new --out")
+                    f"{', '.join(diff)}{hint}); rerun with the same options to resume, or pass "
+                    "a new --out")
             elif fp_diff:
                 raise SpecMismatch(
                     f"{self.path} was written in another environment (run dir vs now: {fp_diff}); "
@@ -243,34 +258,44 @@ class RunDir:
         return latest_by_key(rows)
 
     def _write_manifest(self, config: dict, manifest_extra: dict) -> None:
-        mpath = self.path / MANIFEST
         manifest = {"config": config, "created": _now(), **manifest_extra}
-        tmp = mpath.with_suffix(f".tmp{os.getpid()}")
-        tmp.write_text(json.dumps(manifest, indent=2, sort_keys=True, default=str))
-        os.replace(tmp, mpath)
+        atomic_write(self.path / MANIFEST, json.dumps(manifest, indent=2, sort_keys=True,
+                                                      default=str))
 
     def check_policy(self, identity: dict) -> None:
         """Keep the first worker's policy identity in policy.json; refuse another one, so a
         retrained checkpoint at the same path or another server at the same URL never adds rows
-        to a run written by the first."""
+        to a run written by the first. Shards share the file: it is created whole or not at all
+        (a hard link of a complete temp file), so two shards starting at once cannot both win."""
         path = self.path / POLICY
-        if path.is_file():
-            try:
-                old = json.loads(path.read_text())
-            except (json.JSONDecodeError, UnicodeDecodeError):
-                old = None
-            if old is not None and canonical_json(old) == canonical_json(identity):
-                return
-            if old is not None and (self.shard or self._has_rows()):
-                diff = sorted(k for k in set(old) | set(identity)
-                              if canonical_json(old.get(k)) != canonical_json(identity.get(k)))
-                raise SpecMismatch(
-                    f"{self.path} was written by another policy than the one loaded now "
-                    f"(differs in: {', '.join(diff)}; see {POLICY}): a retrained checkpoint, "
-                    "other stats or another server behind the same URL; pass a new --out")
-        tmp = path.with_suffix(f".tmp{os.getpid()}")
-        tmp.write_text(json.dumps(identity, indent=1, sort_keys=True))
-        os.replace(tmp, path)
+        text = json.dumps(identity, indent=1, sort_keys=True)
+        tmp = path.with_name(f".{POLICY}.tmp{os.getpid()}")
+        tmp.write_text(text)
+        try:
+            os.link(tmp, path)
+            return  # the first identity of this run dir
+        except FileExistsError:
+            pass
+        finally:
+            tmp.unlink(missing_ok=True)
+        try:
+            old = json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            old = None
+        if old is not None and canonical_json(old) == canonical_json(identity):
+            return
+        if not self.shard and not self._has_rows():  # nothing written under the old one
+            atomic_write(path, text)
+            return
+        if old is None:
+            raise BenchError(f"{path} is corrupt (not JSON) and {self.path} holds rows: the "
+                             "policy that wrote them cannot be checked; pass a new --out")
+        diff = sorted(k for k in set(old) | set(identity)
+                      if canonical_json(old.get(k)) != canonical_json(identity.get(k)))
+        raise SpecMismatch(
+            f"{self.path} was written by another policy than the one loaded now (differs in: "
+            f"{', '.join(diff)}; see {POLICY}): a retrained checkpoint, other stats or another "
+            "server behind the same URL; pass a new --out")
 
     def _has_rows(self) -> bool:
         """Any episode or attempt row (beyond a header line) in any file of this run dir."""
@@ -282,16 +307,25 @@ class RunDir:
         return False
 
     def discard_if_unused(self) -> bool:
-        """After a failed start: remove the run dir this run created if it holds no row."""
-        if not self.created or self._has_rows():
+        """After a failed start: remove the run dir this run created if it holds no row. Only a
+        whole run does (it holds the lock exclusively; a shard's siblings may be writing), and
+        it moves the dir aside before emptying it, still holding the lock, so no other run can
+        open the path in between."""
+        if not self.created or self.shard or not self._lock_fds or self._has_rows():
             return False
-        self.close()
-        for p in [self.path / MANIFEST, self.path / POLICY, *self.path.glob("episodes*.csv"),
-                  *self.path.glob("attempts*.csv"), *self.path.glob(".lock*")]:
-            p.unlink(missing_ok=True)
+        aside = self.path.with_name(f".{self.path.name}.discarded{os.getpid()}")
         try:
-            self.path.rmdir()
-        except OSError:  # something else is in it now: leave it
+            os.rename(self.path, aside)
+        except OSError:
+            return False
+        for p in [aside / MANIFEST, aside / POLICY, *aside.glob("episodes*.csv"),
+                  *aside.glob("attempts*.csv"), *aside.glob(".lock*")]:
+            p.unlink(missing_ok=True)
+        self.close()
+        try:
+            aside.rmdir()
+        except OSError:  # something else was in it: put it back
+            os.rename(aside, self.path)
             return False
         return True
 

@@ -160,6 +160,7 @@ class LocalExecutor:
         self.ctx = mp.get_context("spawn")
         self.outbox = self.ctx.Queue()
         self.args = {"policy": cfg.policy, "policy_config": cfg.policy_config,
+                     "parent_pid": os.getpid(),
                      "protocol": cfg.protocol, "hard_reset": opts.hard_reset,
                      "render_every_step": opts.render_every_step,
                      "video_dir": str(rd.path / "videos") if opts.video else None,

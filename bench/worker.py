@@ -260,7 +260,7 @@ def policy_identity(policy) -> dict:
     return md
 
 
-def die_with_parent() -> None:
+def die_with_parent(parent_pid: int | None) -> None:
     """Linux: have the kernel kill this process when its parent dies (a killed ``bench run``
     must not leave ~2 GB workers blocked on an inbox no one will write to)."""
     if not sys.platform.startswith("linux"):
@@ -272,13 +272,13 @@ def die_with_parent() -> None:
         libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
     except (OSError, AttributeError):
         return
-    if os.getppid() == 1:  # the parent died before the call above took effect
-        os._exit(1)
+    if parent_pid is not None and os.getppid() != parent_pid:
+        os._exit(1)  # the parent died before the call above took effect
 
 
 def worker_main(wid: int, args: dict, inbox, outbox) -> None:
     """Process entry point: build the worker, then answer specs until a None arrives."""
-    die_with_parent()
+    die_with_parent(args.get("parent_pid"))
     os.environ.update(args.get("env", {}))
     try:
         worker = Worker(args["policy"], args["policy_config"], args["protocol"],

@@ -65,8 +65,10 @@ def scene_type(bddl_file: str) -> str:
     m = re.search(r"\(problem\s+(\S+?)\)", text, re.IGNORECASE)
     name = (m.group(1) if m else "").lower()
     if name.startswith("bench_plus_"):  # an assets.zip scene (bench.liberoplus_assets.prepare)
+        from bench.liberoplus_assets import SIDECAR
+
         try:  # its own class name says nothing: the sidecar names the LIBERO base class
-            desc = json.loads((Path(bddl_file).parent / "problem.json").read_text())
+            desc = json.loads((Path(bddl_file).parent / SIDECAR).read_text())
             name = str(desc.get("base") or desc.get("upstream_class") or "").lower()
         except (OSError, ValueError):
             pass

@@ -5,6 +5,7 @@ import csv
 import os
 import signal
 import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -123,3 +124,17 @@ def test_sim_instability_is_an_infra_error(libero_env, spatial_task0):
     libero_env.reset(seed=0, options={"init_state": load_init_states(
         spatial_task0.init_states_file)[0]})
     libero_env.step([0, 0, 0, 0, 0, 0, -1])  # the next episode is clean again
+
+
+def test_a_worker_outlives_nothing_but_its_own_parent():
+    """die_with_parent compares with the parent's pid it was given, so a worker of a `bench run`
+    that is PID 1 (a container without an init) keeps running, and one whose parent is gone
+    exits at once."""
+    code = ("import os, sys; from bench.worker import die_with_parent; "
+            "die_with_parent(int(sys.argv[1])); print('alive')")
+    ok = subprocess.run([sys.executable, "-c", code, str(os.getpid())], cwd=ROOT,
+                        capture_output=True, text=True, timeout=60)
+    assert ok.returncode == 0 and ok.stdout.strip() == "alive", ok.stderr
+    gone = subprocess.run([sys.executable, "-c", code, "999999999"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=60)
+    assert gone.returncode == 1 and gone.stdout == ""

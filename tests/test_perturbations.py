@@ -216,3 +216,27 @@ def test_noise_draws_follow_the_frame_seed(env, init):
 
     a, b = frame([1, 2]), frame([1, 3])
     assert np.array_equal(a, frame([1, 2])) and not np.array_equal(a, b)
+
+
+def test_an_episode_seeds_its_noise_from_its_scene(env, init, spatial_task0):
+    """Two official-style noise variants that share the run seed get other draws; one variant
+    run twice gets the same (the episode derives the frame seed from its scene_key)."""
+    from bench.episode import episode_steps
+    from bench.spec import EpisodeSpec
+    from policies.base import Policy  # reads images (needs_images); the loop only resets it
+
+    t = spatial_task0
+    perts = make("noise", kind="glass_blur", level=3)
+
+    def first_frame(variant_id):
+        spec = EpisodeSpec(
+            suite="libero_plus", task_suite="libero_spatial", task_id=0, task_name=t.name,
+            bddl_file=t.bddl_file, init_states_file=t.init_states_file, init_state=0,
+            instruction=t.language, seed=42, policy="noop", policy_config={}, max_steps=2,
+            wait_steps=0, replan_steps=1, image_size=64, dimension="noise",
+            variant={"id": variant_id})
+        obs = next(episode_steps(env, Policy(), spec, init, perts))
+        return obs["agentview_image"]
+
+    a = first_frame(1)
+    assert np.array_equal(a, first_frame(1)) and not np.array_equal(a, first_frame(2))

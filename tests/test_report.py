@@ -239,3 +239,17 @@ def test_compare_mean_over_groups_and_markdown_only(tmp_path):
     assert lo_hi[0] == pytest.approx(0.25) and lo_hi[1] <= 0.25 <= lo_hi[2]
     with pytest.raises(BenchError, match="markdown tables only"):
         report.render([d], fmt="csv", compare=("A", "B"))
+
+
+def test_a_version_an_older_manifest_does_not_record_does_not_split_a_policy(tmp_path):
+    new = manifest(1)
+    new["fingerprint"]["torch"] = "2.13.0"  # recorded since 0.2; absent from older manifests
+    write(tmp_path, [row("p", "libero_spatial", 42, 1)], "old", manifest(1))
+    write(tmp_path, [row("p", "libero_object", 42, 0)], "new", new)
+    md = report.render([tmp_path])
+    assert "| p | 100.0 | 0.0 | - | - | 50.0* |" in md
+    other = manifest(1)
+    other["fingerprint"]["mujoco"] = "3.1.0"  # a version both record, and differs: split
+    write(tmp_path, [row("p", "libero_goal", 42, 1)], "other", other)
+    md = report.render([tmp_path])
+    assert "| p (versions.mujoco=3.1.0) |" in md and "| p (versions.mujoco=3.3.2) |" in md

@@ -177,3 +177,47 @@ def test_the_policy_identity_is_kept_and_another_refused(tmp_path):
     with pytest.raises(SpecMismatch, match="another policy.*differs in: files"):
         rd.check_policy(policy_identity(pol))
     rd.close()
+
+
+def test_a_shard_never_discards_its_siblings_dir(tmp_path):
+    a = RunDir(tmp_path / "r", shard="shard0of2")
+    a.open({"a": 1}, {})
+    b = RunDir(tmp_path / "r", shard="shard1of2")
+    b.open({"a": 1}, {})
+    assert not a.discard_if_unused()  # shard 1 may be writing
+    b.append(make_row(1))
+    a.close()
+    b.close()
+    assert len(read_rows(tmp_path / "r" / "episodes.shard1of2.csv")) == 1
+
+
+def test_other_seeds_say_how_to_resume(tmp_path):
+    rd = RunDir(tmp_path / "r")
+    rd.open({"seeds": [42]}, {})
+    rd.append(make_row(0))
+    rd.close()
+    with pytest.raises(SpecMismatch, match="pass --seed-list 42"):
+        RunDir(tmp_path / "r").open({"seeds": [7]}, {})
+
+
+def test_a_corrupt_policy_json_beside_rows_is_refused(tmp_path):
+    rd = RunDir(tmp_path / "r")
+    rd.open({"a": 1}, {})
+    rd.check_policy({"name": "p"})
+    rd.append(make_row(0))
+    (tmp_path / "r" / "policy.json").write_text("{not json")
+    with pytest.raises(BenchError, match="policy.json is corrupt"):
+        rd.check_policy({"name": "p"})
+    rd.close()
+
+
+def test_a_large_file_is_fingerprinted_by_its_ends(tmp_path):
+    from bench.worker import file_fingerprint
+
+    big = tmp_path / "ckpt.pt"
+    data = bytearray(3 << 20)
+    big.write_bytes(bytes(data))
+    first = file_fingerprint(str(big))
+    data[-1] = 1  # the last MiB changes: seen
+    big.write_bytes(bytes(data))
+    assert file_fingerprint(str(big)) != first and file_fingerprint(str(big))["size"] == 3 << 20
