@@ -4,8 +4,9 @@ Non-obvious behaviours:
 - Images are rendered on demand, not on every physics step, unless ``render_every_step=True``
   (the standard loop, used as the benchmark baseline). A step that a consumer will read images
   after is asked for them (``step(action, render=True)``): they are rendered at the substep where
-  robosuite's camera observables would sample, one substep before the end of the control step,
-  so they are the pixels the standard loop's observation holds. ``images()`` after a step that
+  robosuite's camera observables would sample (after the 23rd of the 25 substeps, as after
+  upstream's reset + set_init_state), so they are the pixels the standard loop's observation
+  holds. ``images()`` after a step that
   did not ask raises instead of rendering a state the standard loop never shows.
 - Steps run through ``bench.fast_step.FastStepper``: robosuite's step, bit-identical, without
   its redundant forward passes and per-substep Python (``fast_step=False``: robosuite's own
@@ -181,7 +182,14 @@ class LiberoEnv:
         for p, realised in self._perturbations:
             p.after_reset(self, realised)
         self.sim.forward()
+        # Observe the state the hooks left, without moving the observables' clocks: each forced
+        # update adds a substep to them, and upstream's reset + set_init_state makes two, so a
+        # third would make every camera sample one substep (2 ms) earlier than upstream's.
+        observables = list(self._env.env._observables.values())
+        clocks = [o._time_since_last_sample for o in observables]
         self._env.env._update_observables(force=True)
+        for o, c in zip(observables, clocks):
+            o._time_since_last_sample = c
         self._raw_obs = self._env.env._get_observations()
         self._frame_rng = np.random.default_rng(options.get("frame_seed", seed))
         self._frames, self._frames_stale = None, False

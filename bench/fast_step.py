@@ -24,7 +24,8 @@ it loops over the contacts in Python; ``ContactCheck`` gives the same answer fro
 
 Observables are updated by robosuite's own code on every substep, as in the stock loop. The
 ``on_sample`` hook fires right after the substep at which they sample. That is where a camera
-observable would render, one substep before the end of the step. ``tests/test_fast_step.py``
+observable would render: after the 23rd of the 25 substeps, where upstream's do after its
+``reset()`` + ``set_init_state()``. ``tests/test_fast_step.py``
 compares the whole ``mjData`` state bit for bit with the stock step. Configurations other than
 one single-arm robot with a fixed-impedance, uncoupled, uninterpolated OSC_POSE controller fall
 back to the stock control code inside the same loop (``FastStepper.reason`` says why).

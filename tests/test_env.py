@@ -126,3 +126,29 @@ def test_robot_liberoplus_mode_survives_a_hard_reset(spatial_task0, init_states)
     assert np.array_equal(trajs[True, True], trajs[False, True])
     assert np.array_equal(trajs[True, False], trajs[False, False])
     assert np.abs(trajs[True, True] - trajs[True, False]).max() > 1e-3
+
+
+def test_observations_sample_at_upstreams_substep(libero_env, init_states):
+    """openpi's and Fast-WAM's loops call reset() then set_init_state(): two forced observable
+    updates. The harness's reset must leave the observables' clocks where those leave them, so
+    each camera and proprio observable samples on the same substep of every step as upstream's
+    (one substep later than it did when reset() forced a third update)."""
+    up = libero_env.robosuite_env
+    a = np.array([0.3, -0.2, 0.1, 0.0, 0.0, 0.1, -1.0])
+
+    def eef_after_steps(reset):
+        reset()
+        clocks = {k: o._time_since_last_sample for k, o in up._observables.items()}
+        for _ in range(3):
+            obs, *_ = up.step(a)
+        return clocks, obs["robot0_eef_pos"].copy()
+
+    def upstream():
+        libero_env._env.reset()
+        libero_env._env.set_init_state(init_states[0])
+
+    want_clocks, want_eef = eef_after_steps(upstream)
+    got_clocks, got_eef = eef_after_steps(
+        lambda: libero_env.reset(seed=0, options={"init_state": init_states[0]}))
+    assert got_clocks == want_clocks and set(want_clocks.values()) == {0.004}
+    np.testing.assert_array_equal(got_eef, want_eef)

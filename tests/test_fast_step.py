@@ -61,8 +61,8 @@ def test_fast_step_is_bit_identical_to_robosuite(suite, task):
 
 
 def test_on_demand_frames_are_the_standard_loops_frames(libero_env, spatial_task0):
-    """The standard loop's images come from robosuite's camera observables, which sample one
-    substep before the end of a control step; the harness renders exactly there."""
+    """The standard loop's images come from robosuite's camera observables, which sample after
+    the 23rd of a control step's 25 substeps; the harness renders exactly there."""
     from bench.env import LiberoEnv
     from bench.suites import load_init_states
 
