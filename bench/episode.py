@@ -6,7 +6,10 @@ Non-obvious behaviours:
 - The policy returns a chunk; the first ``replan_steps`` rows are executed, then it is asked again.
 - Success is the env's ``done`` (the BDDL goal holds); ``steps`` counts policy-driven steps.
 - Any exception is re-raised as EpisodeError tagged by phase, so the runner records an infra
-  error instead of a policy failure.
+  error instead of a policy failure; except a chunk with NaN or inf in it, which is the policy's
+  own failure (upstream's loop counts an episode it cannot finish as failed): the episode ends
+  there, unsuccessful, with ``invalid_action`` in the outcome. A chunk of the wrong shape is a
+  configuration error (the wrong policy for this env) and stays an error, loudly.
 """
 
 from __future__ import annotations
@@ -30,6 +33,10 @@ def _phase(phase: str, fn, *args):
         raise EpisodeError(phase, f"{type(e).__name__}: {e}") from e
 
 
+class InvalidAction(EpisodeError):
+    """The policy's chunk holds NaN or inf: a failed episode, not an infra error."""
+
+
 def check_chunk(chunk) -> np.ndarray:
     a = np.asarray(chunk, dtype=np.float64)
     if a.ndim == 1 and a.shape[0] == 7:
@@ -37,7 +44,7 @@ def check_chunk(chunk) -> np.ndarray:
     if a.ndim != 2 or a.shape[1] != 7 or a.shape[0] == 0:
         raise EpisodeError("policy", f"action chunk must have shape [k, 7], got {list(a.shape)}")
     if not np.isfinite(a).all():
-        raise EpisodeError("policy", "action chunk contains NaN or inf")
+        raise InvalidAction("policy", "action chunk contains NaN or inf")
     return a
 
 
@@ -74,7 +81,12 @@ def episode_steps(env, policy, spec, init_state, perturbations=(), recorder=None
             if policy.needs_images:
                 obs.update({f"{k}_image": v for k, v in _phase("render", env.images).items()})
             obs["episode_key"] = spec.episode_key
-            chunk = check_chunk((yield obs))
+            try:
+                chunk = check_chunk((yield obs))
+            except InvalidAction as e:
+                return {"success": 0, "steps": steps, "instruction": instruction,
+                        "wall_s": round(time.perf_counter() - t0, 3),
+                        "invalid_action": e.message}
             plan.extend(chunk[: spec.replan_steps])
         action = plan.popleft()
         obs, _, done, _, _ = _phase("step", env.step, action, bool(recorder) or

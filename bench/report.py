@@ -415,13 +415,21 @@ def detail_md(t: Table) -> str:
 
 
 def errors_md(rows: list[dict]) -> str:
+    lines = []
     errs = collections.Counter((label_of(r), r["error"].split(":")[0])
                                for r in rows if r["status"] != "ok")
-    if not errs:
-        return ""
-    lines = ["### Errors (excluded from rates)", "| Policy | reason | episodes |", "|---|---|---|"]
-    lines += [f"| {p} | {reason} | {n} |" for (p, reason), n in sorted(errs.items())]
-    return "\n".join(lines) + "\n"
+    if errs:
+        lines += ["### Errors (excluded from rates)", "| Policy | reason | episodes |",
+                  "|---|---|---|"]
+        lines += [f"| {p} | {reason} | {n} |" for (p, reason), n in sorted(errs.items())]
+    failed = collections.Counter((label_of(r), r["error"].split(":")[0])
+                                 for r in rows if r["status"] == "ok" and r.get("error"))
+    if failed:
+        lines += [""] if lines else []
+        lines += ["### Episodes the policy ended itself (counted as failures)",
+                  "| Policy | reason | episodes |", "|---|---|---|"]
+        lines += [f"| {p} | {reason} | {n} |" for (p, reason), n in sorted(failed.items())]
+    return "\n".join(lines) + "\n" if lines else ""
 
 
 RECORD_FIELDS = ["table", "policy", "column", "seed", "successes", "episodes", "rate", "errors",

@@ -160,9 +160,14 @@ class Worker:
             st["obs"] = next(st["gen"]) if chunk is None else st["gen"].send(chunk)
         except StopIteration as stop:
             st["obs"] = None
-            out = stop.value
+            out = dict(stop.value)
+            invalid = out.pop("invalid_action", None)
             # policy_s: the worker's timing of the calls that answered this episode
             st["row"].update(out, status="ok", error="", policy_s=round(st["policy_s"], 3))
+            if invalid:  # a failure the policy caused: counted, and said why
+                st["row"]["error"] = f"invalid_action: {invalid}"
+                st["row"]["flags"] = ";".join(filter(None, [st["row"].get("flags"),
+                                                            "invalid_action"]))
             if st["recorder"]:
                 st["recorder"].close(bool(out["success"]))
             self.finish(st)

@@ -81,10 +81,22 @@ def test_short_chunk_is_requeried():
 
 @pytest.mark.parametrize("bad, msg", [(np.zeros((3, 6)), "shape"), (np.full((2, 7), np.nan), "NaN"),
                                       (np.zeros((0, 7)), "shape")])
-def test_bad_chunks_are_infra_errors(bad, msg):
+def test_bad_chunks_are_refused(bad, msg):
     with pytest.raises(EpisodeError, match=msg) as e:
         check_chunk(bad)
     assert e.value.phase == "policy"
+
+
+def test_a_nan_chunk_ends_the_episode_as_a_failure():
+    class NaNAfterTwo(CountingPolicy):
+        def act(self, obs):
+            chunk = super().act(obs)
+            return np.full_like(chunk, np.nan) if self.calls > 2 else chunk
+
+    pol = NaNAfterTwo(chunk=2)
+    out = run_episode(FakeEnv(), pol, spec(max_steps=10), init_state=None)
+    assert out["success"] == 0 and out["steps"] == 4 and pol.calls == 3
+    assert out["invalid_action"] == "action chunk contains NaN or inf"
 
 
 def test_policy_exception_is_tagged():

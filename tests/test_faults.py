@@ -28,7 +28,6 @@ def base(out, policy, n=2, *extra):
 
 @pytest.mark.parametrize("policy, reason", [
     ("tests.faulty:RaisingPolicy", "policy: RuntimeError: injected policy failure"),
-    ("tests.faulty:NaNPolicy", "policy: action chunk contains NaN or inf"),
     ("tests.faulty:WrongShapePolicy", "policy: action chunk must have shape [k, 7], got [4, 6]"),
 ])
 def test_policy_faults_are_errors_retried_then_final(tmp_path, policy, reason):
@@ -42,6 +41,24 @@ def test_policy_faults_are_errors_retried_then_final(tmp_path, policy, reason):
     assert len(attempts(out)) == 2  # the first attempts, kept for the record
     rep = run_bench("report", str(out), check=True).stdout
     assert "policy | 2 |" in rep  # errors by reason, excluded from rates
+
+
+def test_nan_actions_are_the_policys_failure_not_an_error(tmp_path):
+    """Upstream's loop counts an episode it cannot finish as failed; excluding it would raise a
+    policy's success rate for emitting NaN."""
+    out = tmp_path / "r"
+    p = run_bench(*base(out, "tests.faulty:NaNPolicy", 2, "--retries", "1"))
+    assert p.returncode == 0 and "0 errored for good" in p.stderr, p.stderr
+    rs = rows(out)
+    assert len(rs) == 2 and all(
+        r["status"] == "ok" and r["success"] == "0" and r["steps"] == "0" and r["attempt"] == "1"
+        and r["error"] == "invalid_action: action chunk contains NaN or inf"
+        and "invalid_action" in r["flags"] for r in rs)
+    assert not attempts(out)  # nothing to retry
+    rep = run_bench("report", str(out), check=True).stdout
+    pol = "tests.faulty:NaNPolicy"
+    assert f"| {pol} | 0.0 | - | - | - | 0.0* |" in rep and "Errors" not in rep
+    assert "counted as failures" in rep and f"| {pol} | invalid_action | 2 |" in rep
 
 
 def test_worker_killed_mid_episode_is_replaced_and_retried(tmp_path):
