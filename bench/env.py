@@ -89,6 +89,7 @@ class LiberoEnv:
         self._stepper = None if render_every_step else FastStepper(self._env.env, fast=fast_step)
         self._frames: dict | None = None  # raw frames sampled during the last step
         self._frames_stale = False  # stepped without asking for frames
+        self._t, self._images, self._frame_seed = 0, None, 0  # steps since reset, images() memo
 
     # --- model access for perturbations -------------------------------------------------
     @property
@@ -191,7 +192,12 @@ class LiberoEnv:
         for o, c in zip(observables, clocks):
             o._time_since_last_sample = c
         self._raw_obs = self._env.env._get_observations()
-        self._frame_rng = np.random.default_rng(options.get("frame_seed", seed))
+        # image-noise draws: one generator per control step, from the episode's frame seed and
+        # the step's index, so a frame's corruption never depends on who read frames before it
+        # (the video recorder reads every step, the policy only at queries)
+        fs = options.get("frame_seed", seed)
+        self._frame_seed = 0 if fs is None else fs
+        self._t, self._images = 0, None
         self._frames, self._frames_stale = None, False
         return self._obs(), {"instruction": self._instruction}
 
@@ -221,6 +227,7 @@ class LiberoEnv:
     def step(self, action, render: bool = False):
         """One control step. ``render``: a consumer will read ``images()`` after it."""
         action = np.asarray(action, dtype=np.float64)
+        self._t, self._images = self._t + 1, None
         if self._stepper is None:
             raw, reward, done, info = self._env.step(action)
         else:
@@ -283,7 +290,10 @@ class LiberoEnv:
 
     def images(self) -> dict[str, np.ndarray]:
         """Upright uint8 HxWx3 images, after perturbation hooks: the frames the standard loop's
-        observation holds after the last step (or of the current state after a reset)."""
+        observation holds after the last step (or of the current state after a reset). Every
+        call between two steps returns the same pixels (copies)."""
+        if self._images is not None:
+            return {cam: img.copy() for cam, img in self._images.items()}
         if self.render_every_step:
             raw = {cam: self._raw_obs[f"{CAMERAS[cam]}_image"] for cam in self.cameras}
         elif self._frames is not None:
@@ -294,9 +304,13 @@ class LiberoEnv:
         else:  # after a reset: the state is the one robosuite's forced observation update sees
             raw = self._render_raw()
         out = {cam: np.ascontiguousarray(img[::-1, ::-1]) for cam, img in raw.items()}
-        for p, realised in self._perturbations:
-            out = p.observation(out, realised, self._frame_rng)
-        return out
+        if self._perturbations:
+            rng = np.random.default_rng(np.random.SeedSequence(self._frame_seed,
+                                                               spawn_key=(self._t,)))
+            for p, realised in self._perturbations:
+                out = p.observation(out, realised, rng)
+        self._images = out
+        return {cam: img.copy() for cam, img in out.items()}
 
     def close(self) -> None:
         try:

@@ -240,3 +240,23 @@ def test_an_episode_seeds_its_noise_from_its_scene(env, init, spatial_task0):
 
     a = first_frame(1)
     assert np.array_equal(a, first_frame(1)) and not np.array_equal(a, first_frame(2))
+
+
+def test_a_frames_noise_does_not_depend_on_who_read_frames_before(env, init):
+    """With --video the recorder reads every step's frame, the policy only at queries: the
+    policy's frame must be the same either way (the noise generator is the step's own)."""
+    perts = make("noise", kind="glass_blur", level=3)
+    a = np.array([0.2, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0])
+
+    def frame_at_step_3(read_every_step):
+        env.reset(seed=42, options={"init_state": init, "perturbations": list(perts),
+                                    "frame_seed": [5, 6]})
+        for i in range(3):
+            env.step(a, render=read_every_step or i == 2)
+            if read_every_step:
+                env.images()
+        first = env.images()["agentview"]
+        assert np.array_equal(first, env.images()["agentview"])  # the same between two steps
+        return first
+
+    assert np.array_equal(frame_at_step_3(True), frame_at_step_3(False))
