@@ -170,7 +170,7 @@ class LiberoEnv:
             np.random.seed(seed % 2**32)
             self._env.seed(seed)
         self._env.reset()
-        self._place_fixtures(seed)
+        self._place_fixtures(options.get("fixture_seed", seed))
         if options.get("init_state") is not None:
             state = np.asarray(options["init_state"])
             for p, realised in self._perturbations:
@@ -202,19 +202,22 @@ class LiberoEnv:
         return self._obs(), {"instruction": self._instruction}
 
     def _place_fixtures(self, seed) -> None:
-        """Place LIBERO's fixtures (cabinets, stoves, ...) as a function of the episode seed.
+        """Place LIBERO's fixtures (cabinets, stoves, ...) as a function of the episode.
 
         LIBERO samples fixture poses into the *model* on every reset from the global RNG, and init
         states do not cover them. A hard reset consumes RNG draws while reloading the model, a soft
         one does not, so the same seed put a cabinet up to ~1 cm apart between the two (and in
         upstream's loop fixtures depend on everything that ran before). Re-sampling them with the
         same sampler from a generator seeded by the episode makes the scene a function of the spec
-        and soft reset identical to hard reset.
+        and soft reset identical to hard reset. The episode loop seeds it with (seed, suite, task,
+        init state), so the episodes of a seed vary as upstream's do, and a perturbed episode has
+        the fixtures of its clean twin; ``seed`` may be an int or a list of ints.
         """
         e = self._env.env
         if e.deterministic_reset or not getattr(e, "fixtures_dict", None):
             return
-        np.random.seed((0 if seed is None else seed) % 2**32)
+        seed = 0 if seed is None else seed
+        np.random.seed([x % 2**32 for x in seed] if isinstance(seed, (list, tuple)) else seed % 2**32)
         placements = e.placement_initializer.sample()
         m = self.sim.model
         for pos, quat, obj in placements.values():

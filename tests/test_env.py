@@ -152,3 +152,22 @@ def test_observations_sample_at_upstreams_substep(libero_env, init_states):
         lambda: libero_env.reset(seed=0, options={"init_state": init_states[0]}))
     assert got_clocks == want_clocks and set(want_clocks.values()) == {0.004}
     np.testing.assert_array_equal(got_eef, want_eef)
+
+
+def test_fixtures_vary_by_episode_and_follow_the_fixture_seed():
+    """libero_spatial task 4's cabinet: LIBERO re-samples it on every reset from the global RNG,
+    so upstream's episodes each get their own pose; the harness seeds it per episode."""
+    from bench.env import LiberoEnv
+    from bench.suites import load_init_states, suite_tasks
+
+    task = suite_tasks("libero_spatial")[4]
+    init = load_init_states(task.init_states_file)
+    env = LiberoEnv(task.bddl_file, image_size=32)
+
+    def fixtures(fixture_seed):
+        env.reset(seed=7, options={"init_state": init[0], "fixture_seed": fixture_seed})
+        return env.model.body_pos.copy()
+
+    a = fixtures([7, 1, 4, 0])
+    assert np.array_equal(a, fixtures([7, 1, 4, 0])) and not np.array_equal(a, fixtures([7, 1, 4, 1]))
+    env.close()
