@@ -58,6 +58,11 @@ class Worker:
 
         self.policy = policy if policy is not None else make_policy(policy_name, policy_config)
         self.protocol = protocol
+        served = (getattr(self.policy, "server_metadata", None) or {}).get("protocol")
+        if wid == 0 and isinstance(served, str) and served != protocol:
+            print(f"warning: the server's policy declares the {served!r} protocol but this run "
+                  f"uses {protocol!r} (step limits, wait steps, replan); pass --protocol {served} "
+                  "to evaluate it as it was trained", file=sys.stderr)
         self.video_dir = video_dir
         self.hard_reset = hard_reset
         self.render_every_step = render_every_step

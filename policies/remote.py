@@ -54,6 +54,11 @@ def ws_connect(url: str, **kw):
 
     params = inspect.signature(connect).parameters
     extra = {k: v for k, v in (("proxy", None), ("legacy", True)) if k in params}
+    # No keepalive pings: openpi's server runs inference on its event loop, so an inference
+    # longer than ping_interval + ping_timeout (40 s by default) would cut the connection with
+    # its reply in flight; ``timeout`` bounds each reply instead. A dead peer costs 1 s to close.
+    kw.setdefault("ping_interval", None)
+    kw.setdefault("close_timeout", 1.0)
     return connect(url, compression=None, **extra, **kw)
 
 
@@ -95,15 +100,17 @@ class RemotePolicy(Policy):
         headers = {"Authorization": f"Api-Key {self.api_key}"} if self.api_key else None
         conn = ws_connect(self.url, max_size=self.max_frame, additional_headers=headers,
                           open_timeout=self.timeout)
-        first = conn.recv(timeout=self.timeout)
-        if isinstance(first, str):
+        try:  # a handshake that fails closes its socket (and the connection's threads)
+            first = conn.recv(timeout=self.timeout)
+            if isinstance(first, str):
+                raise BenchError(f"server {self.url} refused: {first.strip()[-300:]}")
+            md = codec.decode(first)
+            if not isinstance(md, dict):
+                raise BenchError(f"server {self.url} sent metadata of type {type(md).__name__}, "
+                                 "expected a map")
+        except BaseException:
             conn.close()
-            raise BenchError(f"server {self.url} refused: {first.strip()[-300:]}")
-        md = codec.decode(first)
-        if not isinstance(md, dict):
-            conn.close()
-            raise BenchError(f"server {self.url} sent metadata of type {type(md).__name__}, "
-                             "expected a map")
+            raise
         return conn, md
 
     def _connect(self) -> None:
@@ -163,13 +170,20 @@ class RemotePolicy(Policy):
             reply = self._conn.recv(timeout=self.timeout)
         except (ConnectionClosed, OSError, TimeoutError) as e:
             self._drop()
-            sent = getattr(e, "sent", None)
-            if sent is not None and sent.code == 1009:
+            rcvd, sent = getattr(e, "rcvd", None), getattr(e, "sent", None)
+            server_first = rcvd is not None and (sent is None or getattr(e, "rcvd_then_sent", 0))
+            if server_first and rcvd.code == 1009:  # the server closed on our frame
+                raise EpisodeError("policy", f"the observation ({len(frame)} bytes) is over "
+                                             f"{self.url}'s frame limit; lower send_size or raise "
+                                             "the server's limit") from None
+            if not server_first and sent is not None and sent.code == 1009:
                 raise EpisodeError("policy", f"server {self.url} sent a frame over max_frame_bytes="
                                              f"{self.max_frame}") from None
             raise EpisodeError("policy", f"lost connection to {self.url} ({type(e).__name__}: "
                                          f"{e}); the episode will be retried after reconnecting")
         if isinstance(reply, str):
+            # openpi's server sends its traceback, then closes (1011): reconnect next time
+            self._drop()
             last = reply.strip().splitlines()[-1] if reply.strip() else "(empty)"
             raise EpisodeError("policy", f"server error from {self.url}: {last[:400]}")
         return self.actions(reply)

@@ -49,7 +49,7 @@ def _image(a, key: str) -> np.ndarray:
     if not (isinstance(a, np.ndarray) and a.dtype == np.uint8 and a.ndim == 3 and a.shape[2] == 3):
         got = f"{a.dtype} {list(a.shape)}" if isinstance(a, np.ndarray) else type(a).__name__
         raise ValueError(f"{key} must be uint8 [H, W, 3], got {got}")
-    return a
+    return np.array(a)  # writable, as a local policy's images are (decoded ones are views)
 
 
 def wire_to_obs(msg, need_images: bool = True) -> dict:
@@ -184,6 +184,10 @@ class PolicyServer:
             actions = np.asarray(actions, dtype=np.float64)
         except Exception:
             return "error in policy inference:\n" + traceback.format_exc(limit=5)
+        if actions.ndim == 1 and actions.shape[0] == 7:
+            actions = actions[None]
+        if actions.ndim != 2 or actions.shape[1] != 7 or actions.shape[0] < 1:
+            return f"error in policy inference: actions of shape {list(actions.shape)}, expected [H, 7]"
         return {"actions": actions, "server_timing": {"infer_ms": ms, "batch_size": n}}
 
     async def _handler(self, ws) -> None:
@@ -231,6 +235,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-batch", type=int, default=8, help="requests per act_batch call")
     p.add_argument("--max-wait-ms", type=float, default=5.0, help="wait for a batch to fill")
     p.add_argument("--max-frame-bytes", type=int, default=16 << 20)
+    p.add_argument("--seed", type=int, help="the run seed the policy is reset with, e.g. for a "
+                   "WAM's noise (default: its protocol's, fastwam 42, openpi 7)")
 
 
 def cmd_serve(a) -> int:
@@ -251,7 +257,10 @@ def cmd_serve(a) -> int:
     if a.host not in ("127.0.0.1", "localhost", "::1") and not api_key:
         print(f"warning: serving on {a.host} without an API key", file=sys.stderr)
     policy = make_policy(a.policy, config)
-    policy.reset(EpisodeInfo("serve", "", 0, "", 0, 0))
+    from bench.suites import get_protocol
+
+    seed = a.seed if a.seed is not None else get_protocol(policy.protocol).seed
+    policy.reset(EpisodeInfo("serve", "", 0, "", seed, 0))  # one stream for the server's life
     server = PolicyServer(policy, a.host, a.port, api_key, a.max_batch, a.max_wait_ms,
                           a.max_frame_bytes)
     try:

@@ -154,3 +154,47 @@ def test_api_key_rejected_is_a_one_line_error(tmp_path):
         assert "api_key" not in pol.metadata()["config"]
     finally:
         s.stop()
+
+
+def test_after_a_servers_error_frame_the_next_call_reconnects():
+    """openpi's server sends its traceback as a text frame, then closes the connection (1011):
+    the client must not spend its next attempt on the dead socket."""
+    from websockets.exceptions import ConnectionClosed
+
+    state = {"conns": 0}
+
+    def handler(conn):
+        state["conns"] += 1
+        conn.send(codec.encode({"name": "openpi-like"}))
+        conn.recv()
+        if state["conns"] == 1:
+            conn.send("Traceback ...\nRuntimeError: boom")
+            conn.close(code=1011)
+            return
+        conn.send(codec.encode({"actions": np.zeros((5, 7))}))
+        try:
+            conn.recv()
+        except ConnectionClosed:
+            pass
+
+    srv = FakeServer(handler)
+    try:
+        pol = remote(srv.url)
+        pol.reset(EP)
+        with pytest.raises(EpisodeError, match="server error .*RuntimeError: boom"):
+            pol.act(env_obs())
+        pol.reset(EP)
+        assert pol.act(env_obs()).shape == (5, 7) and state["conns"] == 2
+        pol.close()
+    finally:
+        srv.stop()
+
+
+def test_an_observation_over_the_servers_limit_is_named_as_ours(tmp_path):
+    srv = ServeProcess("--policy", "noop", "--max-frame-bytes", "1024", log=tmp_path / "s.log")
+    try:
+        pol = remote(srv.url)
+        with pytest.raises(EpisodeError, match="the observation .* is over .*frame limit"):
+            pol.act(env_obs(224))
+    finally:
+        srv.stop()

@@ -233,3 +233,46 @@ def test_healthz_and_no_key_needed_by_default(small_server):
         urllib.request.urlopen(f"http://127.0.0.1:{small_server.port}/healthz", timeout=10)
     except urllib.error.URLError as e:  # pragma: no cover
         pytest.fail(str(e))
+
+
+def test_policies_get_writable_images_and_chunks_are_checked():
+    class Picky(Policy):
+        name = "picky"
+
+        def __init__(self, shape):
+            super().__init__()
+            self.shape = shape
+
+        def act(self, obs):
+            obs["agentview_image"][0, 0] = 1  # a local policy may write into its input
+            return np.zeros(self.shape)
+
+    port = _serve_in_thread(Picky((7,)))
+    client = wcp.WebsocketClientPolicy("127.0.0.1", port)
+    assert client.infer(libero_obs(32))["actions"].shape == (1, 7)  # one action: [1, 7]
+    port = _serve_in_thread(Picky((3, 6)))
+    client = wcp.WebsocketClientPolicy("127.0.0.1", port)
+    with pytest.raises(RuntimeError, match=r"actions of shape \[3, 6\], expected \[H, 7\]"):
+        client.infer(libero_obs(32))
+
+
+def test_a_served_wam_samples_with_its_protocols_seed(tmp_path):
+    """The wire carries no episode: bench serve resets the policy once, with the protocol's
+    seed (fastwam: 42), which a WAM's fixed_per_call noise then uses for every call."""
+    import json
+
+    from tests.test_wam_frontend import DREAM_STATS, FACTORY
+
+    stats = tmp_path / "stats.json"
+    stats.write_text(json.dumps(DREAM_STATS))
+    log = tmp_path / "calls.jsonl"
+    srv = ServeProcess("--policy", "dreamwam", "--policy-arg",
+                       f"model_factory={FACTORY},device=cpu", "--stats", str(stats),
+                       log=tmp_path / "serve.log", env={"WAM_STANDIN_LOG": str(log)})
+    try:
+        client = wcp.WebsocketClientPolicy("127.0.0.1", srv.port)
+        client.infer(libero_obs(64))
+    finally:
+        srv.stop()
+    calls = [json.loads(x) for x in log.read_text().splitlines()]
+    assert [c["seed"] for c in calls if c["event"] == "call"] == [42]
