@@ -16,6 +16,8 @@ Non-obvious behaviours:
 from __future__ import annotations
 
 import os
+import socket
+import threading
 import time
 from typing import Any
 
@@ -60,6 +62,13 @@ def ws_connect(url: str, **kw):
     kw.setdefault("ping_interval", None)
     kw.setdefault("close_timeout", 1.0)
     return connect(url, compression=None, **extra, **kw)
+
+
+def _shutdown(conn) -> None:
+    try:
+        conn.socket.shutdown(socket.SHUT_RDWR)
+    except OSError:
+        pass
 
 
 class RemotePolicy(Policy):
@@ -165,9 +174,18 @@ class RemotePolicy(Policy):
         if self._conn is None:
             self._connect()
         frame = codec.encode(self.observation(obs))
+        # websockets' send has no timeout: a server that stops reading would block it until the
+        # episode watchdog; past ``timeout`` the socket is shut down, which ends the send
+        conn = self._conn
+        timer = threading.Timer(self.timeout, _shutdown, args=(conn,))
+        timer.daemon = True
         try:
-            self._conn.send(frame)
-            reply = self._conn.recv(timeout=self.timeout)
+            timer.start()
+            try:
+                conn.send(frame)
+            finally:
+                timer.cancel()
+            reply = conn.recv(timeout=self.timeout)
         except (ConnectionClosed, OSError, TimeoutError) as e:
             self._drop()
             rcvd, sent = getattr(e, "rcvd", None), getattr(e, "sent", None)

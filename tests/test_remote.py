@@ -198,3 +198,46 @@ def test_an_observation_over_the_servers_limit_is_named_as_ours(tmp_path):
             pol.act(env_obs(224))
     finally:
         srv.stop()
+
+
+def test_a_server_that_stops_reading_cannot_block_a_send_past_the_timeout():
+    """A raw peer: completes the websocket handshake, sends its metadata, then never reads, so
+    the client's send fills the socket buffers and would block for good."""
+    import base64
+    import hashlib
+    import socket
+    import threading
+    import time
+
+    lsock = socket.socket()
+    lsock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    lsock.bind(("127.0.0.1", 0))
+    lsock.listen(1)
+    held = []
+
+    def serve():
+        conn, _ = lsock.accept()
+        held.append(conn)
+        req = b""
+        while b"\r\n\r\n" not in req:
+            req += conn.recv(4096)
+        key = [ln.split(b":", 1)[1].strip() for ln in req.split(b"\r\n")
+               if ln.lower().startswith(b"sec-websocket-key")][0]
+        accept = base64.b64encode(hashlib.sha1(
+            key + b"258EAFA5-E914-47DA-95CA-C5AB0DC85B11").digest())
+        conn.sendall(b"HTTP/1.1 101 Switching Protocols\r\nUpgrade: websocket\r\n"
+                     b"Connection: Upgrade\r\nSec-WebSocket-Accept: " + accept + b"\r\n\r\n")
+        md = codec.encode({"name": "stuck"})
+        conn.sendall(bytes([0x82, len(md)]) + md)  # then never read again
+
+    threading.Thread(target=serve, daemon=True).start()
+    try:
+        pol = remote(f"ws://127.0.0.1:{lsock.getsockname()[1]}", timeout=2, send_size=0)
+        t0 = time.monotonic()
+        with pytest.raises(EpisodeError, match="lost connection"):
+            pol.act(env_obs(1500))  # two 6.75 MB images
+        assert time.monotonic() - t0 < 10
+    finally:
+        for c in held:
+            c.close()
+        lsock.close()
