@@ -13,8 +13,8 @@ from __future__ import annotations
 import collections
 import dataclasses
 import multiprocessing as mp
+import multiprocessing.connection as mp_connection
 import os
-import queue
 import sys
 import time
 
@@ -158,7 +158,6 @@ class LocalExecutor:
                  backend: str):
         self.cfg, self.opts, self.rd, self.summary = cfg, opts, rd, summary
         self.ctx = mp.get_context("spawn")
-        self.outbox = self.ctx.Queue()
         self.args = {"policy": cfg.policy, "policy_config": cfg.policy_config,
                      "parent_pid": os.getpid(),
                      "protocol": cfg.protocol, "hard_reset": opts.hard_reset,
@@ -188,11 +187,17 @@ class LocalExecutor:
         wid = self.next_wid
         self.next_wid += 1
         inbox = self.ctx.Queue()
-        p = self.ctx.Process(target=worker_main, args=(wid, self.args, inbox, self.outbox),
+        # One pipe per worker for its messages, not one queue for all: a worker killed in the
+        # middle of a write (the watchdog, the OOM killer) then poisons only its own pipe, which
+        # reads as closed once this side's write end is closed, instead of a shared queue's lock
+        # or a half-written message that would block every other worker and this reader.
+        reader, writer = self.ctx.Pipe(duplex=False)
+        p = self.ctx.Process(target=worker_main, args=(wid, self.args, inbox, writer),
                              daemon=True)
         p.start()
-        self.workers[wid] = {"proc": p, "inbox": inbox, "specs": {}, "since": None,
-                             "ready": False, "scene": None}
+        writer.close()
+        self.workers[wid] = {"proc": p, "inbox": inbox, "conn": reader, "specs": {},
+                             "since": None, "ready": False, "scene": None}
 
     def run(self, todo: list[EpisodeSpec]) -> None:
         groups: "collections.OrderedDict[str, collections.deque]" = collections.OrderedDict()
@@ -207,13 +212,17 @@ class LocalExecutor:
         try:
             while remaining:
                 self.assign()
-                try:
-                    msg = self.outbox.get(timeout=0.5)
-                except queue.Empty:
-                    msg = None
-                if msg is not None:
+                conns = {w["conn"]: wid for wid, w in self.workers.items() if w["conn"]}
+                ready = mp_connection.wait(list(conns), timeout=0.5)
+                for conn in ready:
+                    try:
+                        msg = conn.recv()
+                    except (EOFError, OSError):  # the worker is gone and its pipe drained
+                        conn.close()
+                        self.workers[conns[conn]]["conn"] = None
+                        continue
                     remaining -= self.handle(msg)
-                else:  # only once the queue is drained, so a dead worker's last rows count
+                if not ready:  # only once the pipes are drained, so a dead worker's rows count
                     remaining -= self.check_health()
         finally:
             for w in self.workers.values():
@@ -225,6 +234,8 @@ class LocalExecutor:
                 w["proc"].join(timeout=10)
                 if w["proc"].is_alive():
                     w["proc"].kill()
+                if w["conn"] is not None:
+                    w["conn"].close()
 
     def next_spec(self, w: dict):
         if w["scene"] in self.groups and self.groups[w["scene"]]:
@@ -326,6 +337,8 @@ class LocalExecutor:
             else:
                 reason = f"worker: process died (exit code {w['proc'].exitcode})"
             del self.workers[wid]
+            if w["conn"] is not None:  # drained: wait() found nothing to read on any pipe
+                w["conn"].close()
             for spec in w["specs"].values():
                 settled += self.infra_error(spec, reason, wid, w["since"])
             if not w["ready"] and not w["specs"]:

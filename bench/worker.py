@@ -287,7 +287,8 @@ def die_with_parent(parent_pid: int | None) -> None:
 
 
 def worker_main(wid: int, args: dict, inbox, outbox) -> None:
-    """Process entry point: build the worker, then answer specs until a None arrives."""
+    """Process entry point: build the worker, then answer specs until a None arrives. ``outbox``
+    is this worker's own pipe to the parent (a Connection)."""
     die_with_parent(args.get("parent_pid"))
     os.environ.update(args.get("env", {}))
     try:
@@ -295,24 +296,24 @@ def worker_main(wid: int, args: dict, inbox, outbox) -> None:
                         args.get("video_dir"), args.get("hard_reset", False),
                         args.get("render_every_step", False), wid)
     except BenchError as e:
-        outbox.put(("fatal", wid, str(e)))
+        outbox.send(("fatal", wid, str(e)))
         return
     except Exception as e:
-        outbox.put(("fatal", wid, f"could not start the policy: {type(e).__name__}: {e}"))
+        outbox.send(("fatal", wid, f"could not start the policy: {type(e).__name__}: {e}"))
         return
     try:
         ident = policy_identity(worker.policy)
     except Exception as e:
-        outbox.put(("fatal", wid, f"could not describe the policy: {type(e).__name__}: {e}"))
+        outbox.send(("fatal", wid, f"could not describe the policy: {type(e).__name__}: {e}"))
         return
-    outbox.put(("ready", wid, {"pid": os.getpid(), "policy": ident}))
+    outbox.send(("ready", wid, {"pid": os.getpid(), "policy": ident}))
     while True:
         msg = inbox.get()
         if msg is None:
             break
         items = [(EpisodeSpec.from_dict(d), attempt) for d, attempt in msg]
         worker.slots = max(worker.slots, len(items))
-        outbox.put(("start", wid, [s.episode_key for s, _ in items]))
+        outbox.send(("start", wid, [s.episode_key for s, _ in items]))
         for row in worker.run_batch(items):
-            outbox.put(("row", wid, row))
+            outbox.send(("row", wid, row))
     worker.close()

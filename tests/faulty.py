@@ -75,3 +75,22 @@ class HangOncePolicy(_OncePer):
         if self.first_time():
             time.sleep(3600)  # past any watchdog
         return super().act(obs)
+
+
+class TornWriteOncePolicy(_OncePer):
+    """Dies half-way through a message to the parent, as a worker killed mid-write would: it
+    writes the start of a frame on every pipe it can write to, then exits."""
+
+    name = "torn_write_once"
+
+    def act(self, obs):
+        if self.first_time():
+            import gc
+            import struct
+            from multiprocessing.connection import Connection
+
+            for c in [o for o in gc.get_objects() if isinstance(o, Connection)]:
+                if c.writable and not c.closed:
+                    os.write(c.fileno(), struct.pack("!i", 4096) + b"half a row")
+            os._exit(9)
+        return super().act(obs)

@@ -75,6 +75,22 @@ def test_worker_killed_mid_episode_is_replaced_and_retried(tmp_path):
     assert len(att) == 1 and att[0]["error"].startswith("worker: process died (exit code -9)")
 
 
+def test_a_worker_dying_mid_message_costs_only_its_episode(tmp_path):
+    """A worker that dies half-way through writing to the parent (killed mid-write) leaves a
+    torn message. Its own pipe reads as closed: the episode is retried on a new worker and the
+    other worker goes on. (With one queue shared by all workers the parent blocked for good.)"""
+    out = tmp_path / "r"
+    p = run_bench(*base(out, "tests.faulty:TornWriteOncePolicy", 4, "--policy-arg",
+                        f"marker_dir={tmp_path}", "--workers", "2"), timeout=240)
+    assert p.returncode == 0, p.stderr
+    rs = rows(out)
+    assert sorted(int(r["init_state"]) for r in rs) == [0, 1, 2, 3]
+    assert all(r["status"] == "ok" for r in rs)
+    assert [r["attempt"] for r in rs if r["init_state"] == "0"] == ["2"]
+    att = attempts(out)
+    assert len(att) == 1 and att[0]["error"].startswith("worker: process died (exit code 9)")
+
+
 def test_hung_policy_hits_the_watchdog(tmp_path):
     out = tmp_path / "r"
     p = run_bench(*base(out, "tests.faulty:HangOncePolicy", 2, "--policy-arg",
