@@ -29,7 +29,7 @@ from pathlib import Path
 
 from bench import stats
 from bench.errors import BenchError
-from bench.results import MANIFEST, latest_by_key, read_rows
+from bench.results import MANIFEST, POLICY, latest_by_key, read_rows
 from bench.suites import SUITE_COLUMNS
 
 LIBERO_COLS = ["libero_spatial", "libero_object", "libero_goal", "libero_10"]
@@ -73,7 +73,20 @@ class Run:
         return {**{k: c.get(k) for k in IDENTITY_KEYS},
                 "prompt_source": extra.get("prompt_source", "clean"),
                 "liberoplus_assets": bool(extra.get("liberoplus_assets")),
-                **{f"versions.{k}": v for k, v in (self.manifest.get("fingerprint") or {}).items()}}
+                **{f"versions.{k}": v for k, v in (self.manifest.get("fingerprint") or {}).items()},
+                # the files the policy loaded (policy.json): a retrained checkpoint at one path
+                **{f"versions.file.{k}": v.get("sha256_ends") for k, v in
+                   (_read_json(self.path / POLICY).get("files") or {}).items()
+                   if isinstance(v, dict)}}
+
+
+def _read_json(path: Path) -> dict:
+    """A small JSON sidecar, or {} when it is absent or unreadable (it only refines labels)."""
+    try:
+        d = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    return d if isinstance(d, dict) else {}
 
 
 def _read_manifest(path: Path) -> dict | None:
@@ -110,8 +123,9 @@ def _flat(ident: dict) -> dict:
 
 def _labels(runs: list[Run]) -> None:
     """Set row["_label"]: the policy name, plus what differs where one name covers several
-    result-changing configurations. Only fields that every manifest of the name records are
-    compared (an older harness records fewer versions), as a resume compares them."""
+    result-changing configurations. Versions and the policy's file fingerprints are compared only
+    where every run of the name records them (an older harness records fewer), as a resume
+    compares them."""
     by_policy: dict[str, list[tuple[Run, dict | None]]] = collections.defaultdict(list)
     for run in runs:
         ident = run.identity()

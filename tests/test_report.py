@@ -253,3 +253,15 @@ def test_a_version_an_older_manifest_does_not_record_does_not_split_a_policy(tmp
     write(tmp_path, [row("p", "libero_goal", 42, 1)], "other", other)
     md = report.render([tmp_path])
     assert "| p (versions.mujoco=3.1.0) |" in md and "| p (versions.mujoco=3.3.2) |" in md
+
+
+def test_runs_whose_checkpoint_contents_differ_are_separate_rows(tmp_path):
+    """Same checkpoint path in both manifests, other weights (policy.json fingerprints)."""
+    for name, sha, s in (("v1", "aaaa", 1), ("v2", "bbbb", 0)):
+        d = write(tmp_path, [row("p", "libero_spatial", 42, s, key=f"{name}k")], name,
+                  manifest(1, policy_config={"checkpoint": "/w/model.pt"}))
+        (d / "policy.json").write_text(json.dumps(
+            {"name": "p", "files": {"checkpoint": {"size": 10, "sha256_ends": sha}}}))
+    md = report.render([tmp_path])
+    assert "| p (versions.file.checkpoint=aaaa) | 100.0 |" in md
+    assert "| p (versions.file.checkpoint=bbbb) | 0.0 |" in md
