@@ -122,7 +122,11 @@ class RayExecutor(LocalExecutor):
         if not ray.is_initialized():
             if self.opts.ray_address:
                 check_reachable(self.opts.ray_address)
-                ray.init(address=self.opts.ray_address, log_to_driver=False)
+                try:
+                    ray.init(address=self.opts.ray_address, log_to_driver=False)
+                except Exception as e:  # AuthenticationError, ConnectionError, version mismatch
+                    raise BenchError(f"--ray-address {self.opts.ray_address}: Ray could not "
+                                     f"connect: {first_line(e)}") from None
             else:
                 ray.init(num_cpus=max(1, self.opts.workers), include_dashboard=False,
                          log_to_driver=False)
@@ -231,6 +235,12 @@ def check_reachable(address: str, timeout: float = 10.0) -> None:
         raise BenchError(f"--ray-address {address}: nothing answers there ({e.strerror or e}); "
                          "start the head with `ray start --head --port=PORT` or fix the "
                          "address") from None
+
+
+def first_line(e: BaseException) -> str:
+    """An exception's first non-empty line (Ray's messages span several)."""
+    lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+    return lines[0] if lines else type(e).__name__
 
 
 def startup_error(text: str) -> str:

@@ -1,6 +1,7 @@
 """--executor ray on a local Ray instance started by the test: same rows as the local executor."""
 
 import os
+import secrets
 import shutil
 import socket
 import subprocess
@@ -27,13 +28,22 @@ def ray_cluster(tmp_path_factory):
         ray_bin = shutil.which("ray")
     port = free_port()
     tmp = tmp_path_factory.mktemp("ray")
-    env = dict(os.environ, RAY_USAGE_STATS_ENABLED="0")
-    subprocess.run([ray_bin, "start", "--head", f"--port={port}", "--num-cpus=2",
-                    "--include-dashboard=false", "--disable-usage-stats",
-                    f"--temp-dir={tmp}", "--node-ip-address=127.0.0.1"],
-                   check=True, capture_output=True, env=env, timeout=180)
-    yield f"127.0.0.1:{port}"
-    subprocess.run([ray_bin, "stop", "--force"], capture_output=True, env=env, timeout=120)
+    # Ray 2.5x+ turns token authentication on by default: the head and every client need the
+    # same token. The test makes its own (not ~/.ray/auth_token) and hands it to the bench runs
+    # through RAY_AUTH_TOKEN_PATH, as a user would with a real cluster's token.
+    token = tmp / "auth_token"
+    token.write_text(secrets.token_hex(32))
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("RAY_AUTH_TOKEN_PATH", str(token))
+        mp.setenv("RAY_USAGE_STATS_ENABLED", "0")
+        p = subprocess.run([ray_bin, "start", "--head", f"--port={port}", "--num-cpus=2",
+                            "--include-dashboard=false", "--disable-usage-stats",
+                            f"--temp-dir={tmp}", "--node-ip-address=127.0.0.1"],
+                           capture_output=True, text=True, env=dict(os.environ), timeout=180)
+        assert p.returncode == 0, f"ray start failed:\n{p.stdout}\n{p.stderr}"
+        yield f"127.0.0.1:{port}"
+        subprocess.run([ray_bin, "stop", "--force"], capture_output=True, env=dict(os.environ),
+                       timeout=120)
 
 
 def test_ray_executor_matches_local_and_resumes(tmp_path, ray_cluster):
@@ -66,6 +76,21 @@ def test_a_worker_that_cannot_start_is_one_line(tmp_path, ray_cluster):
     err = [ln for ln in p.stderr.splitlines() if ln.startswith("error:")]
     assert p.returncode == 2 and "Traceback" not in p.stderr and not out.exists()
     assert err == ["error: Bad config for policy 'random': scale must be in (0, 1], got 5"]
+
+
+def test_a_client_without_the_clusters_token_is_one_line(tmp_path, ray_cluster, monkeypatch):
+    import ray
+
+    if not hasattr(ray._raylet, "AuthenticationTokenLoader"):
+        pytest.skip(f"Ray {ray.__version__} has no token authentication")
+    monkeypatch.setenv("RAY_AUTH_TOKEN_PATH", str(tmp_path / "missing_token"))
+    (tmp_path / "missing_token").write_text("")
+    p = run_bench("run", "--policy", "random", "--suite", "libero_goal", "--tasks", "2",
+                  "--episodes-per-task", "1", *FAST, "--out", str(tmp_path / "r"), "--executor",
+                  "ray", "--ray-address", ray_cluster, timeout=120)
+    err = [ln for ln in p.stderr.splitlines() if ln.startswith("error:")]
+    assert p.returncode == 2 and "Traceback" not in p.stderr and not (tmp_path / "r").exists()
+    assert len(err) == 1 and "Ray could not connect" in err[0] and "token" in err[0], p.stderr
 
 
 def test_an_address_where_nothing_answers_fails_fast(tmp_path):
