@@ -28,7 +28,7 @@ def ray_cluster(tmp_path_factory):
         ray_bin = shutil.which("ray")
     port = free_port()
     tmp = tmp_path_factory.mktemp("ray")
-    # Ray 2.5x+ turns token authentication on by default: the head and every client need the
+    # Recent Ray (2.61) turns token authentication on by default: the head and every client need the
     # same token. The test makes its own (not ~/.ray/auth_token) and hands it to the bench runs
     # through RAY_AUTH_TOKEN_PATH, as a user would with a real cluster's token.
     token = tmp / "auth_token"
