@@ -6,15 +6,21 @@ import collections
 
 from bench import stats
 from bench.errors import BenchError
-from bench.report import label_of
+from bench.report import LIBERO_COLS, PLUS_COLS, _perturbed_column, label_of
+
+#: the groups whose unweighted mean is a report's Avg.: LIBERO's four suites (LIBERO-90 is shown
+#: after Avg., not in it) and LIBERO-Plus's seven dimensions
+AVERAGED = {"LIBERO": LIBERO_COLS, "LIBERO-Plus": PLUS_COLS}
 
 
-def group_of(row: dict) -> str:
+def group_of(row: dict) -> tuple[str, str]:
+    """(table, column) as the report files the row: LIBERO-Plus dimension, LIBERO suite, or the
+    Perturbed table's suite + perturbation spec."""
     if row["suite"] == "libero_plus":
-        return row["dimension"]
+        return "LIBERO-Plus", row["dimension"]
     if row["dimension"] == "clean":
-        return row["task_suite"]
-    return f"{row['dimension']} L{row['level']}" if row.get("level") else row["dimension"]
+        return "LIBERO", row["task_suite"]
+    return "Perturbed", _perturbed_column(row)
 
 
 def resolve(rows: list[dict], name: str) -> str:
@@ -32,7 +38,7 @@ def resolve(rows: list[dict], name: str) -> str:
                      f"{', '.join(labels)}")
 
 
-def pairs(rows: list[dict], a: str, b: str) -> dict[str, list[tuple[int, int]]]:
+def pairs(rows: list[dict], a: str, b: str) -> dict[tuple[str, str], list[tuple[int, int]]]:
     a, b = resolve(rows, a), resolve(rows, b)
     by = {a: {}, b: {}}
     for r in rows:
@@ -62,6 +68,7 @@ def compare_md(rows: list[dict], a: str, b: str) -> str:
         pr = allp if g == "all (pooled)" else ps[g]
         if g != "all (pooled)":
             allp.extend(pr)
+            g = g[1] if len({t for t, _ in ps}) == 1 else f"{g[0]}: {g[1]}"
         xa, xb = [x for x, _ in pr], [y for _, y in pr]
         d, lo, hi = stats.paired_bootstrap(xa, xb)
         wa = sum(1 for x, y in pr if x > y)
@@ -69,12 +76,15 @@ def compare_md(rows: list[dict], a: str, b: str) -> str:
         lines.append(f"| {g} | {len(pr)} | {100 * stats.mean(xa):.1f} | {100 * stats.mean(xb):.1f}"
                      f" | {100 * d:+.1f} | [{100 * lo:+.1f}, {100 * hi:+.1f}] | "
                      f"{stats.mcnemar_p(wb, wa):.3g} | {wa} | {wb} |")
-    if len(ps) > 1:
-        groups = [ps[g] for g in sorted(ps)]
+    for table, cols in AVERAGED.items():  # one mean per benchmark, over its Avg.'s columns
+        groups = [ps[(table, c)] for c in cols if (table, c) in ps]
+        if len(groups) < 2:
+            continue
         d, lo, hi = stats.stratified_bootstrap(groups)
         ma = stats.mean(stats.mean(x for x, _ in g) for g in groups)
         mb = stats.mean(stats.mean(y for _, y in g) for g in groups)
-        lines.append(f"| mean over the {len(ps)} groups (unweighted, as Avg.) | {len(allp)} | "
+        n = sum(map(len, groups))
+        lines.append(f"| {table}: mean over the {len(groups)} groups (unweighted, as Avg.) | {n} | "
                      f"{100 * ma:.1f} | {100 * mb:.1f} | {100 * d:+.1f} | "
                      f"[{100 * lo:+.1f}, {100 * hi:+.1f}] (resampled within groups) | - | - | - |")
     return "\n".join(lines) + "\n"

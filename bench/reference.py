@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from bench.report import LIBERO_COLS, PARTIAL, PLUS_COLS, PLUS_NAMES, _avg_md, _cell_md
+from bench.report import (LIBERO_COLS, PARTIAL, PLUS_COLS, PLUS_NAMES, UNEVEN, _avg_md,
+                          _cell_md)
 from bench.suites import SUITE_COLUMNS
 
 # Two seeds each; per-column values, then the paper's Avg.
@@ -46,5 +47,6 @@ def reference_md(tables) -> str:
              _rows("LIBERO", LIBERO_COLS, SUITE_COLUMNS, by.get("LIBERO"), PAPER_LIBERO, 1)]
     return "\n".join(parts) + ("Reference rows are the paper's reported numbers, not measured "
                                f"here. * Avg. over the columns present only; {PARTIAL} from a run "
-                               "that has not finished. Policy names map: " + ", ".join(
+                               f"that has not finished or has error rows; {UNEVEN} seeds over "
+                               "different episodes. Policy names map: " + ", ".join(
                                    f"{k} = {v}" for k, v in POLICY_NAMES.items()) + ".\n")

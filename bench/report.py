@@ -30,7 +30,7 @@ from pathlib import Path
 from bench import stats
 from bench.errors import BenchError
 from bench.results import MANIFEST, POLICY, latest_by_key, read_rows
-from bench.suites import SUITE_COLUMNS
+from bench.suites import PROTOCOLS, SUITE_COLUMNS
 
 LIBERO_COLS = ["libero_spatial", "libero_object", "libero_goal", "libero_10"]
 PLUS_COLS = ["camera", "robot", "language", "light", "background", "noise", "layout"]
@@ -41,6 +41,7 @@ PLUS_NAMES = {"camera": "Cam.", "robot": "Robot", "language": "Lang.", "light": 
 IDENTITY_KEYS = ("policy", "policy_config", "protocol", "max_steps", "wait_steps", "replan_steps",
                  "image_size")
 PARTIAL = "\u2020"  # dagger
+UNEVEN = "\u2021"  # double dagger: the seeds of a cell cover different episodes
 
 
 @dataclasses.dataclass
@@ -65,12 +66,26 @@ class Run:
         """True when every planned episode has a row; None when there is no manifest."""
         return None if self.planned is None else len(self.rows) >= self.planned
 
+    @property
+    def errors(self) -> int:
+        return sum(1 for r in self.rows if r["status"] != "ok")
+
     def identity(self) -> dict | None:
         if self.manifest is None:
             return None
-        c = self.config
+        c = dict(self.config)
         extra = c.get("extra") or {}
+        proto = PROTOCOLS.get(c.get("protocol"))
+        if proto is not None:  # the protocol's defaults, spelled out or not, are one config
+            for k in ("wait_steps", "replan_steps"):
+                c[k] = getattr(proto, k) if c.get(k) is None else c[k]
+            if c.get("max_steps") is not None and c.get("suite") in proto.max_steps and \
+                    c["max_steps"] == proto.max_steps[c["suite"]]:
+                c["max_steps"] = None
+        server = _read_json(self.path / POLICY).get("server")
         return {**{k: c.get(k) for k in IDENTITY_KEYS},
+                # a remote policy: the metadata frame of the server behind the URL
+                **({"server": server} if server is not None else {}),
                 "prompt_source": extra.get("prompt_source", "clean"),
                 "liberoplus_assets": bool(extra.get("liberoplus_assets")),
                 **{f"versions.{k}": v for k, v in (self.manifest.get("fingerprint") or {}).items()},
@@ -123,9 +138,9 @@ def _flat(ident: dict) -> dict:
 
 def _labels(runs: list[Run]) -> None:
     """Set row["_label"]: the policy name, plus what differs where one name covers several
-    result-changing configurations. Versions and the policy's file fingerprints are compared only
-    where every run of the name records them (an older harness records fewer), as a resume
-    compares them."""
+    result-changing configurations. A version or file fingerprint that one run records and
+    another does not (an older harness, a lost policy.json) counts as a difference: what cannot
+    be shown to be the same is not pooled."""
     by_policy: dict[str, list[tuple[Run, dict | None]]] = collections.defaultdict(list)
     for run in runs:
         ident = run.identity()
@@ -133,9 +148,7 @@ def _labels(runs: list[Run]) -> None:
             by_policy[pol].append((run, None if ident is None else _flat(ident)))
     for pol, members in by_policy.items():
         flats = [fl for _, fl in members if fl is not None]
-        common = set.intersection(*(set(fl) for fl in flats)) if flats else set()
-        # a config key absent from one manifest is a default there: compare it anyway
-        common |= {f for fl in flats for f in fl if not f.startswith("versions.")}
+        common = {f for fl in flats for f in fl}
 
         def key(fl):
             return None if fl is None else json.dumps({f: fl.get(f) for f in sorted(common)},
@@ -230,14 +243,22 @@ class Table:
             lambda: collections.defaultdict(lambda: collections.defaultdict(lambda: [0, 0])))
         self.errors = collections.defaultdict(collections.Counter)
         self.substitutes = collections.defaultdict(collections.Counter)
-        #: partial[label] = columns holding rows from a run that has not finished
+        #: partial[label] = columns holding rows from a run that has not finished, or error rows
         self.partial = collections.defaultdict(set)
+        #: cover[label][column][seed] = the episodes (seed aside) the seed's rows are of
+        self.cover = collections.defaultdict(
+            lambda: collections.defaultdict(lambda: collections.defaultdict(set)))
 
     def add(self, row: dict, column: str, label: str | None = None) -> None:
         pol = label or label_of(row)
         run = row.get("_run")
-        if run is not None and run.complete is False:
+        # provisional: the run has not finished (or has no manifest to say), or this episode
+        # ended in an error that `--retry-errors` may turn into a success or a failure
+        if run is None or run.complete is not True or row["status"] != "ok":
             self.partial[pol].add(column)
+        self.cover[pol][column][int(row["seed"])].add(
+            tuple(row.get(k) for k in ("suite", "task_suite", "task_id", "task_name",
+                                       "init_state")))
         if row.get("fidelity") == "substitute":
             self.substitutes[pol][column] += 1
         if row["status"] != "ok":
@@ -257,13 +278,21 @@ class Table:
         vals = [v for v in vals if v is not None]
         return stats.mean(vals) if vals else None
 
+    def uneven(self, pol: str, col: str) -> bool:
+        """The cell's seeds cover different episodes (a run of fewer tasks or episodes per
+        task), so its mean over seeds averages rates of unlike sets."""
+        return len({frozenset(c) for c in self.cover[pol].get(col, {}).values()}) > 1
+
+    def provisional(self, pol: str, col: str) -> bool:
+        return col in self.partial[pol] or self.uneven(pol, col)
+
     def complete(self, pol: str) -> bool:
         """Every averaged column has rows (the runs behind them may still be partial)."""
         return all(self.cell(pol, c) is not None for c in self.columns)
 
     def final(self, pol: str) -> bool:
-        """Every averaged column has rows and none of them is from an unfinished run."""
-        return self.complete(pol) and not (self.partial[pol] & set(self.columns))
+        """Every averaged column has rows, all from finished runs, its seeds over one set."""
+        return self.complete(pol) and not any(self.provisional(pol, c) for c in self.columns)
 
     def pooled(self, pol: str) -> tuple[int, int]:
         k = n = 0
@@ -343,10 +372,13 @@ def runs_md(runs: list[Run]) -> str:
              "|---|---|---|---|---|---|---|"]
     for run in runs:
         labels = sorted({r["_label"] for r in run.rows}) or [run.config.get("policy", "?")]
-        errs = sum(1 for r in run.rows if r["status"] != "ok")
+        errs = run.errors
         seeds = run.config.get("seeds") or sorted({int(r["seed"]) for r in run.rows})
         status = {True: "complete", False: f"**incomplete** ({PARTIAL})",
-                  None: "no manifest: planned count unknown"}[run.complete]
+                  None: f"no manifest: planned count unknown ({PARTIAL})"}[run.complete]
+        if run.complete and errs:
+            status = (f"**finished with {errs} error row(s)** ({PARTIAL}; excluded from rates, "
+                      "`--retry-errors` reruns them)")
         planned = "?" if run.planned is None else str(run.planned)
         suites = run.config.get("suite") or ", ".join(sorted({r["suite"] for r in run.rows}))
         lines.append(f"| {_shown_path(run.path)} | {', '.join(labels)} | {suites} | "
@@ -355,14 +387,18 @@ def runs_md(runs: list[Run]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _marks(t: Table, pol: str, cols) -> str:
+    return ((PARTIAL if t.partial[pol] & set(cols) else "")
+            + (UNEVEN if any(t.uneven(pol, c) for c in cols) else ""))
+
+
 def _cell_md(t: Table, pol: str, col: str) -> str:
-    return _pct(t.cell(pol, col), t.digits) + (PARTIAL if col in t.partial[pol] else "")
+    return _pct(t.cell(pol, col), t.digits) + _marks(t, pol, [col])
 
 
 def _avg_md(t: Table, pol: str) -> str:
     mark = "" if t.complete(pol) else "*"
-    mark += PARTIAL if t.partial[pol] & set(t.columns) else ""
-    return _pct(t.avg(pol), t.digits) + mark
+    return _pct(t.avg(pol), t.digits) + mark + _marks(t, pol, t.columns)
 
 
 def markdown(tables: list[Table], detail: bool) -> str:
@@ -378,8 +414,8 @@ def markdown(tables: list[Table], detail: bool) -> str:
             avg = [_avg_md(t, pol)] if t.average else []
             after = [_cell_md(t, pol, c) for c in t.after]
             k, n = t.pooled(pol)
-            pooled = [_pct(k / n if n else None, t.digits) + (
-                PARTIAL if t.partial[pol] & set(t.columns) else "")] if plus else []
+            pooled = [_pct(k / n if n else None, t.digits) + _marks(t, pol, t.columns)
+                      ] if plus else []
             out.append("| " + " | ".join([pol] + cells + avg + after + pooled) + " |")
             if t.substitutes[pol]:
                 share = [f"{100 * t.substitutes[pol][c] / t.episodes(pol, c):.0f}%"
@@ -391,8 +427,12 @@ def markdown(tables: list[Table], detail: bool) -> str:
         if t.average and any(not t.complete(p) for p in t.policies()):
             notes.append("\\* Avg. over the columns present only.")
         if any(t.partial[p] for p in t.policies()):
-            notes.append(f"{PARTIAL} includes rows of a run that has not finished (see Runs): "
-                         "provisional, not a final number.")
+            notes.append(f"{PARTIAL} includes rows of a run that has not finished, or whose error "
+                         "rows are excluded (see Runs): provisional, not a final number.")
+        if any(t.uneven(p, c) for p in t.policies() for c in t.shown()):
+            notes.append(f"{UNEVEN} its seeds cover different episodes (runs of other tasks or "
+                         "episodes per task, see Runs): the mean over seeds averages unlike sets; "
+                         "run the missing episodes or report the seeds apart.")
         if t.after and t.average:
             notes.append(f"Avg. is over {', '.join(t.names.get(c, c) for c in t.columns)} only.")
         if notes:
@@ -458,7 +498,7 @@ def as_records(tables: list[Table]) -> list[dict]:
     for t in tables:
         for pol in t.policies():
             for col in t.shown():
-                fin = col not in t.partial[pol]
+                fin = not t.provisional(pol, col)
                 for seed, (k, n) in sorted(t.counts[pol].get(col, {}).items()):
                     recs.append({"table": t.title, "policy": pol, "column": col, "seed": seed,
                                  "successes": k, "episodes": n,

@@ -41,14 +41,16 @@ def test_libero_table_mean_over_seeds_and_unweighted_avg(tmp_path):
     for s, succ in ((1, [1, 0]), (2, [1, 1])):
         rows += [row("p", "libero_object", s, x) for x in succ]
     rows.append(row("p", "libero_object", 1, "", status="error", error="step: boom"))
-    d = write(tmp_path, rows)
+    d = write(tmp_path, rows, manifest=manifest(len(rows), seeds=[1, 2]))
     t = report.build_tables(report.load([d]))[0]
     assert t.cell("p", "libero_spatial") == pytest.approx((0.75 + 0.25) / 2)
     assert t.cell("p", "libero_object") == pytest.approx((0.5 + 1.0) / 2)
     assert t.avg("p") == pytest.approx((0.5 + 0.75) / 2)
     assert t.errors["p"]["libero_object"] == 1
     md = report.render([d])
-    assert "| p | 50.0 | 75.0 | - | - | 62.5* |" in md
+    # the error row may still become a success or a failure (--retry-errors): provisional
+    assert "| p | 50.0 | 75.0\u2020 | - | - | 62.5*\u2020 |" in md
+    assert "**finished with 1 error row(s)** (\u2020" in md
     assert "step" in md and "Errors" in md
     recs = json.loads(report.render([d], fmt="json"))
     sp = [r for r in recs if r["column"] == "libero_spatial" and r["seed"] == 1][0]
@@ -173,7 +175,7 @@ def test_runs_that_differ_in_config_are_separate_rows_and_copies_are_refused(tmp
 
 def test_libero_avg_is_over_the_four_suites_only(tmp_path):
     rows = [row("p", s, 42, 1) for s in report.LIBERO_COLS] + [row("p", "libero_90", 42, 0)]
-    md = report.render([write(tmp_path, rows)])
+    md = report.render([write(tmp_path, rows, manifest=manifest(5))])
     assert "| Policy | Spatial | Object | Goal | Long | Avg. | LIBERO-90 |" in md
     assert "| p | 100.0 | 100.0 | 100.0 | 100.0 | 100.0 | 0.0 |" in md
 
@@ -233,7 +235,8 @@ def test_compare_mean_over_groups_and_markdown_only(tmp_path):
     d = write(tmp_path, rows)
     md = report.render([d], compare=("A", "B"))
     assert "| all (pooled) | 110 | 9.1 | 0.0 | +9.1 |" in md
-    assert "| mean over the 2 groups (unweighted, as Avg.) | 110 | 50.0 | 0.0 | +50.0 | " \
+    assert "| LIBERO-Plus: mean over the 2 groups (unweighted, as Avg.) | 110 | 50.0 | 0.0 | " \
+           "+50.0 | " \
            "[+50.0, +50.0]" in md
     lo_hi = stats.stratified_bootstrap([[(1, 0), (0, 0)], [(1, 1)]])
     assert lo_hi[0] == pytest.approx(0.25) and lo_hi[1] <= 0.25 <= lo_hi[2]
@@ -241,18 +244,22 @@ def test_compare_mean_over_groups_and_markdown_only(tmp_path):
         report.render([d], fmt="csv", compare=("A", "B"))
 
 
-def test_a_version_an_older_manifest_does_not_record_does_not_split_a_policy(tmp_path):
+def test_a_version_one_manifest_does_not_record_splits_a_policy(tmp_path):
+    """What cannot be shown to be the same is not pooled: an older manifest (or a lost
+    policy.json) that does not record a version or file the other records is its own row."""
     new = manifest(1)
     new["fingerprint"]["torch"] = "2.13.0"  # recorded since 0.2; absent from older manifests
     write(tmp_path, [row("p", "libero_spatial", 42, 1)], "old", manifest(1))
     write(tmp_path, [row("p", "libero_object", 42, 0)], "new", new)
     md = report.render([tmp_path])
-    assert "| p | 100.0 | 0.0 | - | - | 50.0* |" in md
+    assert "| p (versions.torch=2.13.0) | - | 0.0 |" in md
+    assert "| p (versions.torch=null) | 100.0 | - |" in md
     other = manifest(1)
     other["fingerprint"]["mujoco"] = "3.1.0"  # a version both record, and differs: split
     write(tmp_path, [row("p", "libero_goal", 42, 1)], "other", other)
     md = report.render([tmp_path])
-    assert "| p (versions.mujoco=3.1.0) |" in md and "| p (versions.mujoco=3.3.2) |" in md
+    assert "| p (versions.mujoco=3.1.0, versions.torch=null) |" in md
+    assert "| p (versions.mujoco=3.3.2, versions.torch=null) |" in md
 
 
 def test_runs_whose_checkpoint_contents_differ_are_separate_rows(tmp_path):
@@ -265,3 +272,69 @@ def test_runs_whose_checkpoint_contents_differ_are_separate_rows(tmp_path):
     md = report.render([tmp_path])
     assert "| p (versions.file.checkpoint=aaaa) | 100.0 |" in md
     assert "| p (versions.file.checkpoint=bbbb) | 0.0 |" in md
+
+
+def test_seeds_over_different_episodes_are_marked_not_averaged_silently(tmp_path):
+    """Seed 42 ran tasks 0-1 (1/2), seed 43 only task 0 (0/1): the mean over seeds averages
+    unlike sets, so the cell says so and is not final."""
+    a = [row("p", "libero_spatial", 42, s) for s in (1, 0)]
+    a[1]["task_id"] = 1
+    write(tmp_path, a, "s42", manifest(2, seeds=[42]))
+    write(tmp_path, [row("p", "libero_spatial", 43, 0)], "s43",
+          manifest(1, seeds=[43], tasks=[0]))
+    md = report.render([tmp_path])
+    assert "| p | 25.0\u2021 | - | - | - | 25.0*\u2021 |" in md
+    assert "\u2021 its seeds cover different episodes" in md
+    recs = json.loads(report.render([tmp_path], fmt="json"))
+    cell = [r for r in recs if r["column"] == "libero_spatial" and r["seed"] == "mean"][0]
+    assert cell["final"] is False
+    # the same two seeds over the same episodes: no mark
+    (tmp_path / "s43" / "episodes.csv").unlink()
+    b = [row("p", "libero_spatial", 43, s) for s in (0, 0)]
+    b[1]["task_id"] = 1
+    write(tmp_path, b, "s43b", manifest(2, seeds=[43]))
+    md = report.render([tmp_path / "s42", tmp_path / "s43b"])
+    assert "| p | 25.0 | - | - | - | 25.0* |" in md and "\u2021" not in md
+
+
+def test_protocol_defaults_spelled_out_or_not_are_one_configuration(tmp_path):
+    """--wait-steps 10 on openpi is openpi's default: the two runs are one row (two seeds)."""
+    write(tmp_path, [row("p", "libero_goal", 42, 1)], "a", manifest(1, wait_steps=10))
+    write(tmp_path, [row("p", "libero_goal", 43, 0)], "b", manifest(1, seeds=[43]))
+    md = report.render([tmp_path])
+    assert "| p | - | - | 50.0 | - | 50.0* |" in md
+    write(tmp_path, [row("p", "libero_goal", 44, 0)], "c", manifest(1, seeds=[44], wait_steps=0))
+    md = report.render([tmp_path])
+    assert "| p (wait_steps=0) |" in md and "| p (wait_steps=10) |" in md
+
+
+def test_another_server_behind_one_url_is_another_row(tmp_path):
+    """policy.json keeps the server's metadata frame: two run dirs against ws://host:8000 that
+    met different models do not pool."""
+    for name, seed, model in (("a", 42, "v1"), ("b", 43, "v2")):
+        d = write(tmp_path, [row("remote", "libero_goal", seed, 1)], name,
+                  manifest(1, policy="remote", seeds=[seed]))
+        (d / "policy.json").write_text(json.dumps({"name": "remote", "server": {"model": model}}))
+    md = report.render([tmp_path])
+    assert '| remote (server={"model":"v1"}) |' in md and '| remote (server={"model":"v2"}) |' in md
+
+
+def test_compare_means_are_per_benchmark_over_avgs_columns(tmp_path):
+    """LIBERO-90 is not in LIBERO's Avg., and LIBERO and LIBERO-Plus groups are not averaged
+    together."""
+    rows = []
+    for pol, wins in (("A", 1), ("B", 0)):
+        for suite in ("libero_spatial", "libero_goal", "libero_90"):
+            for i in range(4):
+                r = row(pol, suite, 42, wins if suite != "libero_90" else 1 - wins)
+                r["scene_key"] = f"{suite}{i}"
+                rows.append(r)
+        for dim in ("camera", "noise"):
+            for i in range(4):
+                r = row(pol, "libero_goal", 42, wins, dimension=dim, plus=True)
+                r["scene_key"] = f"{dim}{i}"
+                rows.append(r)
+    md = report.render([write(tmp_path, rows)], compare=("A", "B"))
+    assert "| LIBERO: mean over the 2 groups (unweighted, as Avg.) | 8 | 100.0 | 0.0 | +100.0" in md
+    assert "| LIBERO-Plus: mean over the 2 groups (unweighted, as Avg.) | 8 | 100.0 | 0.0 |" in md
+    assert "| LIBERO: libero_90 | 4 | 0.0 | 100.0 | -100.0 |" in md
