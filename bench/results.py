@@ -167,6 +167,22 @@ def latest_by_key(rows: list[dict]) -> dict[str, dict]:
     return out
 
 
+def _held(path: Path) -> bool:
+    """Whether another process holds a lock on ``path`` now."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return False
+    except BlockingIOError:
+        return True
+    finally:
+        os.close(fd)
+
+
 class RunDir:
     """A results directory owned by one run (or by one shard of a plan) at a time."""
 
@@ -179,6 +195,7 @@ class RunDir:
         self._lock_path = self.path / f".lock{suffix}"
         self._lock_fds: list[int] = []
         self.created = False  # open() made the directory
+        self._policy_checked = False  # check_policy accepted a first identity in this process
 
     def open(self, config: dict, manifest_extra: dict) -> dict[str, dict]:
         """Lock, check or write the manifest, repair a torn line; return existing rows by key."""
@@ -193,8 +210,13 @@ class RunDir:
         self._lock()
         if self.shard:
             n = self.shard.split("of")[1]
-            other = sorted(p.name for p in self.path.glob("episodes.shard*of*.csv")
-                           if p.name.rsplit("of", 1)[1] != f"{n}.csv")
+            other = {p.name for p in self.path.glob("episodes.shard*of*.csv")
+                     if p.name.rsplit("of", 1)[1] != f"{n}.csv"}
+            # a shard of another N that started at the same moment has no file yet, but it holds
+            # its lock (taken above, before either looked): at least one of the two refuses
+            other |= {p.name for p in self.path.glob(".lock.shard*of*")
+                      if p.name.rsplit("of", 1)[1] != n and _held(p)}
+            other = sorted(other)
             if other:
                 self.close()
                 raise BenchError(f"{self.path} holds shards of another split ({', '.join(other)}); "
@@ -266,7 +288,10 @@ class RunDir:
         """Keep the first worker's policy identity in policy.json; refuse another one, so a
         retrained checkpoint at the same path or another server at the same URL never adds rows
         to a run written by the first. Shards share the file: it is created whole or not at all
-        (a hard link of a complete temp file), so two shards starting at once cannot both win."""
+        (a hard link of a complete temp file), so two shards starting at once cannot both win.
+        A dir with no rows takes a new identity, but only at this process's first check: a second
+        worker that loaded another policy is refused, not written over the first."""
+        first, self._policy_checked = not self._policy_checked, True
         path = self.path / POLICY
         text = json.dumps(identity, indent=1, sort_keys=True)
         tmp = path.with_name(f".{POLICY}.tmp{os.getpid()}")
@@ -284,7 +309,7 @@ class RunDir:
             old = None
         if old is not None and canonical_json(old) == canonical_json(identity):
             return
-        if not self.shard and not self._has_rows():  # nothing written under the old one
+        if first and not self.shard and not self._has_rows():  # nothing written under the old one
             atomic_write(path, text)
             return
         if old is None:

@@ -1,5 +1,7 @@
 """Run dir: CSV writing, torn-line repair, manifest checks and the lock."""
 
+import json
+
 import pytest
 
 from bench.errors import BenchError, SpecMismatch
@@ -153,6 +155,21 @@ def test_shards_of_another_split_are_refused(tmp_path):
     b.close()
 
 
+def test_shards_of_two_splits_starting_at_once_do_not_both_run(tmp_path):
+    """Shard 0/2 has taken its lock but written nothing yet (open() looks right after locking):
+    shard 0/3 must still see it. A lock file nobody holds (a shard that died before writing)
+    does not block."""
+    a = RunDir(tmp_path / "r", shard="shard0of2")
+    a.path.mkdir()
+    a._lock()  # what open() holds when it looks for other splits
+    with pytest.raises(BenchError, match=r"shards of another split \(.lock.shard0of2\)"):
+        RunDir(tmp_path / "r", shard="shard0of3").open({"a": 1}, {})
+    a.close()
+    c = RunDir(tmp_path / "r", shard="shard0of3")
+    c.open({"a": 1}, {})
+    c.close()
+
+
 def test_out_that_cannot_be_created_is_one_line(tmp_path):
     (tmp_path / "file").write_text("x")
     with pytest.raises(BenchError, match="cannot be created"):
@@ -177,6 +194,20 @@ def test_the_policy_identity_is_kept_and_another_refused(tmp_path):
     with pytest.raises(SpecMismatch, match="another policy.*differs in: files"):
         rd.check_policy(policy_identity(pol))
     rd.close()
+
+
+def test_a_second_worker_with_another_policy_is_refused_before_any_row(tmp_path):
+    """Workers report ready before the first episode ends: the second one's different policy
+    must be refused, not written over the first one's policy.json."""
+    (tmp_path / "r").mkdir()
+    (tmp_path / "r" / "policy.json").write_text('{"name": "left over from a failed start"}')
+    rd = RunDir(tmp_path / "r")
+    rd.open({"a": 1}, {})
+    rd.check_policy({"name": "p", "server": {"model": "v1"}})  # a dir with no rows: taken over
+    with pytest.raises(SpecMismatch, match="differs in: server"):
+        rd.check_policy({"name": "p", "server": {"model": "v2"}})
+    rd.close()
+    assert json.loads((tmp_path / "r" / "policy.json").read_text())["server"] == {"model": "v1"}
 
 
 def test_a_shard_never_discards_its_siblings_dir(tmp_path):
