@@ -99,6 +99,7 @@ class RemotePolicy(Policy):
         self.retries, self.backoff, self.max_frame = int(retries), float(backoff), max_frame_bytes
         self._conn = None
         self.server_metadata: dict = {}
+        self._connected_once = False  # a reconnect must find the same server (metadata frame)
         try:
             self._connect()
         except EpisodeError as e:
@@ -131,7 +132,14 @@ class RemotePolicy(Policy):
             if attempt:
                 time.sleep(self.backoff * 2 ** (attempt - 1))
             try:
-                self._conn, self.server_metadata = self._connect_once()
+                conn, md = self._connect_once()
+                if self._connected_once and md != self.server_metadata:
+                    conn.close()
+                    raise EpisodeError("policy", f"the server at {self.url} changed: its metadata "
+                                       "frame differs from the first connection's (another model "
+                                       "or checkpoint behind the same URL); rows of this run came "
+                                       "from the first one, so pass a new --out")
+                self._conn, self.server_metadata, self._connected_once = conn, md, True
                 return
             except InvalidStatus as e:  # 401 / 403 etc.: retrying will not help
                 raise BenchError(f"server {self.url} rejected the connection: HTTP "

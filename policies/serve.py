@@ -152,13 +152,20 @@ def _settle(fut: asyncio.Future, out, ms: float, n: int) -> None:
 class PolicyServer:
     def __init__(self, policy, host: str = "127.0.0.1", port: int = 8000,
                  api_key: str | None = None, max_batch: int = 8, max_wait_ms: float = 5.0,
-                 max_frame_bytes: int = 16 << 20):
+                 max_frame_bytes: int = 16 << 20, seed: int | None = None):
         self.policy, self.host, self.port = policy, host, int(port)
         self.api_key = api_key or None
         self.max_frame = int(max_frame_bytes)
         self.need_images = bool(getattr(policy, "needs_images", True))
         self.batcher = Batcher(policy, max_batch, max_wait_ms)
-        md = dict(policy.metadata(), server="bench serve", wire="openpi-msgpack-numpy")
+        from bench.worker import policy_identity
+
+        # the policy's metadata with a fingerprint of every file it loaded, and its seed: a
+        # client's run dir keeps this frame, so a retrained checkpoint served at the same path,
+        # or another --seed, is another identity
+        md = dict(policy_identity(policy), server="bench serve", wire="openpi-msgpack-numpy")
+        if seed is not None:
+            md["seed"] = seed
         self.metadata = json.loads(json.dumps(md, default=str))
 
     def _process_request(self, connection, request):
@@ -262,7 +269,7 @@ def cmd_serve(a) -> int:
     seed = a.seed if a.seed is not None else get_protocol(policy.protocol).seed
     policy.reset(EpisodeInfo("serve", "", 0, "", seed, 0))  # one stream for the server's life
     server = PolicyServer(policy, a.host, a.port, api_key, a.max_batch, a.max_wait_ms,
-                          a.max_frame_bytes)
+                          a.max_frame_bytes, seed)
     try:
         asyncio.run(server.serve_forever())
     except KeyboardInterrupt:

@@ -114,9 +114,9 @@ def test_no_server_is_a_clear_error_after_bounded_retries():
         make_policy("remote", {"url": "http://x"})
 
 
-def scripted_on(port, replies):
+def scripted_on(port, replies, name="fake"):
     def handler(conn):
-        conn.send(codec.encode({"name": "fake"}))
+        conn.send(codec.encode({"name": name}))
         for reply in replies:
             conn.recv()
             conn.send(reply)
@@ -241,3 +241,22 @@ def test_a_server_that_stops_reading_cannot_block_a_send_past_the_timeout():
         for c in held:
             c.close()
         lsock.close()
+
+
+def test_a_reconnect_that_finds_another_server_fails_instead_of_mixing_rows():
+    """The run dir keeps the first connection's metadata frame; a model swapped behind the URL
+    while the run reconnects must not answer the rest of its episodes."""
+    srv = scripted(["close"])
+    try:
+        pol = remote(srv.url)
+        with pytest.raises(EpisodeError, match="lost connection"):
+            pol.act(env_obs())
+    finally:
+        srv.stop()
+    srv2 = scripted_on(srv.port, [codec.encode({"actions": np.zeros((5, 7))})], name="other")
+    try:
+        with pytest.raises(EpisodeError, match="server at .* changed"):
+            pol.reset(EP)
+        assert pol.metadata()["server"] == {"name": "fake"}
+    finally:
+        srv2.stop()

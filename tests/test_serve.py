@@ -67,6 +67,19 @@ def test_openpi_client_talks_to_bench_serve(server):
     assert r3["actions"].shape == (5, 7)
 
 
+def test_the_metadata_frame_fingerprints_what_the_server_loaded(tmp_path):
+    """A client's run dir keeps this frame: a checkpoint retrained at the same path, or another
+    --seed, must change it."""
+    ckpt = tmp_path / "model.pt"
+    ckpt.write_bytes(b"v1" * 5000)
+    md1 = PolicyServer(Policy(checkpoint=str(ckpt)), seed=7).metadata
+    ckpt.write_bytes(b"v2" * 5000)
+    md2 = PolicyServer(Policy(checkpoint=str(ckpt)), seed=7).metadata
+    md3 = PolicyServer(Policy(checkpoint=str(ckpt)), seed=8).metadata
+    assert md1["files"]["checkpoint"]["size"] == 10000 and md1["seed"] == 7
+    assert md1["files"] != md2["files"] and md2 != md3 and md1["server"] == "bench serve"
+
+
 def test_api_key_is_required(server):
     from websockets.exceptions import InvalidStatus
 
