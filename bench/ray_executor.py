@@ -144,10 +144,10 @@ class RayExecutor(LocalExecutor):
         self.progress = Progress(len(todo), self.opts.quiet)
         self.actors, self.inflight = {}, {}
         mine = fingerprint()
-        for _ in range(max(1, min(self.opts.workers, len(todo)))):
-            self.spawn_actor(mine)
         remaining = len(todo)
         try:
+            for _ in range(max(1, min(self.opts.workers, len(todo)))):
+                self.spawn_actor(mine)
             while remaining:
                 for wid in list(self.actors):
                     if wid not in {v[0] for v in self.inflight.values()}:
@@ -170,11 +170,20 @@ class RayExecutor(LocalExecutor):
         pol = self.policy_actors[wid % len(self.policy_actors)] if self.policy_actors else None
         actor = self.EnvActor.options(num_cpus=1).remote(self.args, wid, pol)
         try:
-            check_fingerprint(mine, self.ray.get(actor.fingerprint.remote()))
-            self.rd.check_policy(self.ray.get(actor.policy_identity.remote()))
+            check_fingerprint(mine, self.ray.get(actor.fingerprint.remote(),
+                                                 timeout=START_TIMEOUT_S))
+            self.rd.check_policy(self.ray.get(actor.policy_identity.remote(),
+                                              timeout=START_TIMEOUT_S))
         except BenchError:
             self.ray.kill(actor)
             raise
+        except self.ray.exceptions.GetTimeoutError:
+            # not placed (no free CPU: --workers above the cluster's) or stuck loading
+            self.ray.kill(actor)
+            cpus = self.ray.cluster_resources().get("CPU", 0)
+            raise BenchError(f"Ray env worker {wid} did not start within {START_TIMEOUT_S} s "
+                             f"(the cluster has {cpus:g} CPUs, {len(self.actors)} workers already "
+                             "hold one each); lower --workers or add nodes") from None
         except (self.ray.exceptions.RayActorError, self.ray.exceptions.RayTaskError) as e:
             # its __init__ (or describing its policy) raised: say why, in a line
             self.ray.kill(actor)
@@ -219,6 +228,12 @@ class RayExecutor(LocalExecutor):
             self.spawn_actor(mine)
         print(f"warning: replaced Ray worker {wid}: {reason}", file=sys.stderr)
         return settled
+
+
+#: how long an env actor may take to be placed and load its policy before the run gives up
+#: (BENCH_RAY_START_TIMEOUT_S overrides it)
+_t = os.environ.get("BENCH_RAY_START_TIMEOUT_S", "600")
+START_TIMEOUT_S = int(_t) if _t.isdigit() and int(_t) > 0 else 600
 
 
 def check_reachable(address: str, timeout: float = 10.0) -> None:

@@ -209,6 +209,7 @@ class LocalExecutor:
         for _ in range(n):
             self.spawn()
         remaining = len(todo)
+        health_at = time.monotonic()
         try:
             while remaining:
                 self.assign()
@@ -222,8 +223,11 @@ class LocalExecutor:
                         self.workers[conns[conn]]["conn"] = None
                         continue
                     remaining -= self.handle(msg)
-                if not ready:  # only once the pipes are drained, so a dead worker's rows count
+                # also under steady traffic (many workers leave wait() idle rarely): a dead or
+                # hung worker must not wait for a quiet moment
+                if not ready or time.monotonic() - health_at > 1.0:
                     remaining -= self.check_health()
+                    health_at = time.monotonic()
         finally:
             for w in self.workers.values():
                 try:
@@ -314,13 +318,29 @@ class LocalExecutor:
 
     def infra_error(self, spec: EpisodeSpec, reason: str, wid: int, since: float) -> int:
         """Record an episode lost with its worker (died, hung); returns as ``record`` does."""
-        from bench.worker import base_row
+        from bench.worker import base_row, finished_at
 
         row = base_row(spec)
         row.update(status="error", error=reason, attempt=self.attempts[spec.episode_key],
                    protocol=self.cfg.protocol, worker=wid, success="", steps="",
-                   wall_s=round(time.time() - since, 3))
+                   wall_s=round(time.time() - since, 3), finished_at=finished_at())
         return self.record(spec, row)
+
+    def drain(self, w: dict) -> int:
+        """Read what a dead or killed worker left in its pipe, then close it. A message cut
+        off half-way (killed mid-write) reads as EOF: only that worker's pipe is lost."""
+        settled, conn = 0, w["conn"]
+        if conn is None:
+            return 0
+        try:
+            while conn.poll():
+                settled += self.handle(conn.recv())
+        except (EOFError, OSError):
+            pass
+        finally:
+            conn.close()
+            w["conn"] = None
+        return settled
 
     def check_health(self) -> int:
         settled = 0
@@ -336,9 +356,8 @@ class LocalExecutor:
                 reason = f"timeout: episode exceeded {self.opts.episode_timeout:g} s (watchdog)"
             else:
                 reason = f"worker: process died (exit code {w['proc'].exitcode})"
+            settled += self.drain(w)  # what it wrote before it went counts (a row, a fatal)
             del self.workers[wid]
-            if w["conn"] is not None:  # drained: wait() found nothing to read on any pipe
-                w["conn"].close()
             for spec in w["specs"].values():
                 settled += self.infra_error(spec, reason, wid, w["since"])
             if not w["ready"] and not w["specs"]:

@@ -39,6 +39,11 @@ def rss_mb() -> float:
         return 0.0
 
 
+def finished_at() -> str:
+    """A row's finish time (UTC, ISO 8601): the later of two rows of one status wins."""
+    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+
+
 def base_row(spec: EpisodeSpec) -> dict:
     return {
         "episode_key": spec.episode_key, "scene_key": spec.scene_key, "policy": spec.policy,
@@ -192,8 +197,7 @@ class Worker:
 
     @staticmethod
     def finish(st: dict) -> None:
-        st["row"]["finished_at"] = datetime.datetime.now(datetime.timezone.utc).isoformat(
-            timespec="seconds")
+        st["row"]["finished_at"] = finished_at()
         st["row"]["rss_mb"] = rss_mb()
         st["done"] = True
 

@@ -104,13 +104,21 @@ def test_bad_input_is_one_line(tmp_path, args, msg):
 
 
 def test_killing_the_parent_alone_takes_its_workers_with_it(tmp_path):
+    """The worker is blocked in a policy call that sleeps an hour when its parent dies: only the
+    kernel's parent-death signal can end it (a worker between episodes would also notice its
+    closed pipe, so that case could not tell)."""
     out = tmp_path / "run"
-    args = ["run", "--policy", "random", "--suite", "libero_spatial", "--tasks", "0",
-            "--episodes-per-task", "5", "--out", str(out), "--image-size", "64", "--max-steps",
+    args = ["run", "--policy", "tests.faulty:HangOncePolicy", "--policy-arg",
+            f"marker_dir={tmp_path}", "--suite", "libero_spatial", "--tasks", "0",
+            "--episodes-per-task", "2", "--out", str(out), "--image-size", "64", "--max-steps",
             "30", "--wait-steps", "2", "--quiet"]
     proc = subprocess.Popen(bench_cmd(*args), cwd=ROOT, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
-    wait_for_rows(out, 1)
+    deadline = time.time() + 240
+    while time.time() < deadline and not list(tmp_path.glob("hang_once-*")):
+        time.sleep(0.2)
+    assert list(tmp_path.glob("hang_once-*")), "the worker never reached the hanging call"
+    time.sleep(1)  # into the sleep
 
     def children():
         kids = Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()

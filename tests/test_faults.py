@@ -171,3 +171,39 @@ def test_a_worker_outlives_nothing_but_its_own_parent():
     gone = subprocess.run([sys.executable, "-c", code, "999999999"], cwd=ROOT,
                           capture_output=True, text=True, timeout=60)
     assert gone.returncode == 1 and gone.stdout == ""
+
+
+def test_a_row_left_in_a_dead_workers_pipe_counts(tmp_path):
+    """A worker that wrote its row and then died between the parent's wait() and its health
+    check: the row is read and written, not replaced by a 'process died' error."""
+    import collections
+    import multiprocessing as mp
+
+    from bench.plan import RunConfig, plan
+    from bench.results import RunDir, read_rows
+    from bench.runner import ExecOptions, LocalExecutor, Progress, Summary
+    from bench.worker import base_row
+
+    cfg = RunConfig(policy="random", suite="libero_goal", tasks=(2,), episodes_per_task=1)
+    spec = plan(cfg)[0]
+    rd = RunDir(tmp_path / "r")
+    rd.open({"a": 1}, {})
+    ex = LocalExecutor(cfg, ExecOptions(out=str(tmp_path / "r"), quiet=True), rd,
+                       Summary(planned=1, skipped=0), "egl")
+    ex.groups, ex.progress = collections.OrderedDict(), Progress(1, True)
+    ctx = mp.get_context("spawn")
+    proc = ctx.Process(target=int)  # a real process that has exited
+    proc.start()
+    proc.join()
+    reader, writer = ctx.Pipe(duplex=False)
+    row = dict(base_row(spec), status="ok", success=1, steps=5, attempt=1)
+    writer.send(("row", 0, row))
+    writer.close()
+    ex.attempts[spec.episode_key] = 1
+    ex.workers[0] = {"proc": proc, "inbox": None, "conn": reader, "ready": True, "since": 0.0,
+                     "specs": {spec.episode_key: spec}, "scene": spec.scene}
+    assert ex.check_health() == 1
+    rd.close()
+    got = read_rows(tmp_path / "r" / "episodes.csv")
+    assert [(r["status"], r["success"]) for r in got] == [("ok", "1")]
+    assert 0 not in ex.workers and reader.closed

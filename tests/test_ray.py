@@ -93,6 +93,20 @@ def test_a_client_without_the_clusters_token_is_one_line(tmp_path, ray_cluster, 
     assert len(err) == 1 and "Ray could not connect" in err[0] and "token" in err[0], p.stderr
 
 
+def test_more_workers_than_the_cluster_can_place_is_one_line(tmp_path, ray_cluster,
+                                                             monkeypatch):
+    """The cluster has 2 CPUs: a third env actor is never placed. The run must say so, not wait
+    for it forever."""
+    monkeypatch.setenv("BENCH_RAY_START_TIMEOUT_S", "15")
+    out = tmp_path / "r"
+    p = run_bench("run", "--policy", "random", "--suite", "libero_goal", "--tasks", "2",
+                  "--episodes-per-task", "3", *FAST, "--out", str(out), "--executor", "ray",
+                  "--ray-address", ray_cluster, "--workers", "3", timeout=300)
+    err = [ln for ln in p.stderr.splitlines() if ln.startswith("error:")]
+    assert p.returncode == 2 and "Traceback" not in p.stderr and not out.exists(), p.stderr
+    assert len(err) == 1 and "did not start within 15 s" in err[0] and "2 CPUs" in err[0]
+
+
 def test_an_address_where_nothing_answers_fails_fast(tmp_path):
     p = run_bench("run", "--policy", "random", "--suite", "libero_goal", "--tasks", "2",
                   "--episodes-per-task", "1", *FAST, "--out", str(tmp_path / "r"), "--executor",
