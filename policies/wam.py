@@ -14,11 +14,12 @@ Non-obvious behaviours:
 - Upstream seeds the noise with its run seed (42) on every call (``seed_mode=fixed_per_call``;
   here the episode's run seed, so ``--seeds 2`` samples with 42, then 43), so repeated trials of
   one init state are not independent; ``per_episode`` draws one seed stream per episode.
-- ``act`` returns the executed part of the 32-step chunk (``replan_steps`` rows). The wait steps
-  and step limits are run by the episode loop from the ``fastwam`` protocol (30 wait steps,
-  400/700 steps, replan 10); ``bench run --wait-steps/--replan-steps/--max-steps`` change them
-  there. The policy args ``replan_steps`` (truncates the chunk) and ``wait_steps`` (recorded, and
-  returned by ``protocol_overrides`` for the runner) describe the same knobs.
+- ``act`` returns the whole 32-step chunk; the episode loop executes the run's replan steps of it,
+  as upstream's loop executes ``action_chunk[:replan_steps]``. The wait steps, step limits and
+  replan come from the ``fastwam`` protocol (30 wait steps, 400/700 steps, replan 10);
+  ``bench run --wait-steps/--replan-steps/--max-steps`` change them, and the policy args
+  ``replan_steps`` and ``wait_steps`` are the same knobs (``protocol_overrides`` hands them to
+  the runner; the flags win), so what the manifest records is what runs.
 """
 
 from __future__ import annotations
@@ -199,9 +200,11 @@ class NoiseSeeds:
 
     def reset(self, episode: EpisodeInfo) -> None:
         base = episode.seed if self.seed is None else self.seed
+        # the episode key too: LIBERO-Plus's ~250 variants of a base task all start from init
+        # state 0, and must not share one stream
         self._latest = (base, np.random.default_rng(np.random.SeedSequence(
             [base, episode.seed, episode.task_id, episode.init_state,
-             zlib.crc32(episode.task_suite.encode())])))
+             zlib.crc32(episode.task_suite.encode()), zlib.crc32(episode.episode_key.encode())])))
         self._streams[episode.episode_key] = self._latest
         while len(self._streams) > self.MAX_STREAMS:
             self._streams.pop(next(iter(self._streams)))
@@ -347,7 +350,7 @@ class WamPolicy(Policy):
         return self.postprocess(out)
 
     def postprocess(self, action) -> np.ndarray:
-        """Normalised model output [T, 7] (or [1, T, 7]) -> env actions, executed part only."""
+        """Normalised model output [T, 7] (or [1, T, 7]) -> env actions, the whole chunk."""
         if hasattr(action, "detach"):
             action = action.detach().float().cpu().numpy()
         a = np.asarray(action, dtype=np.float32)
@@ -356,11 +359,11 @@ class WamPolicy(Policy):
         if a.ndim != 2 or a.shape[1] != ACTION_DIM or a.shape[0] < self.cfg.replan_steps:
             raise ValueError(f"{self.name} model returned actions of shape {list(a.shape)}, "
                              f"expected [{self.cfg.horizon}, {ACTION_DIM}]")
+        # NaN / inf pass through: the episode loop ends the episode as the policy's failure
+        # (invalid_action), as upstream's loop would count it, instead of an error row
         a = gripper_to_env(self.action_norm.denormalize(a), self.cfg.binarize_gripper)
-        if not np.isfinite(a).all():
-            raise FloatingPointError(f"{self.name} produced non-finite actions")
         self.last_chunk = a
-        return a[: self.cfg.replan_steps]
+        return a  # the whole chunk: the loop executes the run's replan_steps of it
 
     def metadata(self) -> dict:
         md = super().metadata()

@@ -183,6 +183,11 @@ def test_noise_seed_modes():
     assert [per.next() for _ in range(3)] == a and len(set(a)) == 3
     per.reset(EpisodeInfo("k2", "libero_spatial", 0, "x", 42, 4))
     assert [per.next() for _ in range(3)] != a
+    # two LIBERO-Plus variants of one base task: same task, init state 0 and seed, other keys
+    per.reset(EpisodeInfo("variant1", "libero_spatial", 0, "x", 42, 0))
+    v1 = [per.next() for _ in range(3)]
+    per.reset(EpisodeInfo("variant2", "libero_spatial", 0, "x", 42, 0))
+    assert [per.next() for _ in range(3)] != v1
     # two episodes in lockstep on one policy: each keeps its own stream
     per.reset(ep)
     per.reset(EpisodeInfo("k2", "libero_spatial", 0, "x", 42, 4))
@@ -209,7 +214,7 @@ def test_adapter_act_with_standin(tmp_path, name):
     assert pol.protocol == "fastwam"
     pol.reset(EpisodeInfo("k", "libero_spatial", 0, "open the drawer", 42, 0))
     chunk = pol.act(_obs())
-    assert chunk.shape == (10, 7) and pol.last_chunk.shape == (32, 7)
+    assert chunk.shape == (32, 7) and pol.last_chunk is chunk  # the loop executes 10 of it
     assert set(np.unique(chunk[:, 6])) <= {-1.0, 0.0, 1.0}
     call = pol.model.calls[-1]
     assert call["seed"] == 42 and call["image_shape"] == [1, 3, 224, 448]
@@ -223,10 +228,14 @@ def test_adapter_act_with_standin(tmp_path, name):
     x[:, :6] = 0.25
     x[:16, 6], x[16:, 6] = 0.4, -0.2
     out = pol.postprocess(x)
-    assert out.shape == (10, 7) and (out[:, :6] == 0.25).all() and (out[:, 6] == -1).all()
-    assert (pol.last_chunk[16:, 6] == 1).all()
+    # the whole chunk: the episode loop executes the run's replan steps of it
+    assert out.shape == (32, 7) and (out[:, :6] == 0.25).all() and (out[:16, 6] == -1).all()
+    assert (out[16:, 6] == 1).all()
     with pytest.raises(ValueError, match="shape"):
         pol.postprocess(np.zeros((5, 7)))
+    # a diverged model's NaN reaches the loop (which ends the episode as the policy's failure)
+    x[3, 2] = np.nan
+    assert np.isnan(pol.postprocess(x)[3, 2])
 
 
 def test_denormalisation_with_fastwam_stats(tmp_path):
