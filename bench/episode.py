@@ -78,7 +78,7 @@ def episode_steps(env, policy, spec, init_state, perturbations=(), recorder=None
         obs, *_ = _phase("step", env.step, noop,
                          bool(recorder) or (query_images and i == spec.wait_steps - 1))
         if recorder:
-            recorder.add(_phase("render", env.images))
+            _phase("render", recorder.add, _phase("render", env.images))
     plan: collections.deque = collections.deque()
     steps, success = 0, False
     while steps < spec.max_steps:
@@ -98,7 +98,7 @@ def episode_steps(env, policy, spec, init_state, perturbations=(), recorder=None
                                     (query_images and not plan and steps + 1 < spec.max_steps))
         steps += 1
         if recorder:
-            recorder.add(_phase("render", env.images))
+            _phase("render", recorder.add, _phase("render", env.images))
         if done:
             success = True
             break

@@ -105,7 +105,12 @@ class Worker:
         from bench.suites import load_init_states
 
         if spec.init_states_file not in self._init_cache:
-            self._init_cache = {spec.init_states_file: load_init_states(spec.init_states_file)}
+            try:
+                states = load_init_states(spec.init_states_file)
+            except Exception as e:  # missing, truncated or foreign file: this episode's error
+                raise EpisodeError("reset", f"cannot load init states {spec.init_states_file}: "
+                                   f"{type(e).__name__}: {e}") from None
+            self._init_cache = {spec.init_states_file: states}
         states = self._init_cache[spec.init_states_file]
         return states[spec.init_state] if states.ndim == 2 else states
 
@@ -154,7 +159,10 @@ class Worker:
             if self.video_dir:
                 from bench.video import Recorder
 
-                st["recorder"] = Recorder(self.video_dir, spec)
+                try:
+                    st["recorder"] = Recorder(self.video_dir, spec)
+                except Exception as e:  # e.g. the videos dir cannot be written
+                    raise EpisodeError("render", f"video: {type(e).__name__}: {e}") from None
             st["gen"] = episode_steps(env, self.policy, spec, self.init_state(spec), perts,
                                       st["recorder"])
             self.advance(st, None)
@@ -179,7 +187,11 @@ class Worker:
                 st["row"]["flags"] = ";".join(filter(None, [st["row"].get("flags"),
                                                             "invalid_action"]))
             if st["recorder"]:
-                st["recorder"].close(bool(out["success"]))
+                try:
+                    st["recorder"].close(bool(out["success"]))
+                except Exception as e:  # the episode ran: its row stands, the video is lost
+                    print(f"warning: video of {st['spec'].episode_key} not saved: "
+                          f"{type(e).__name__}: {e}", file=sys.stderr)
             self.finish(st)
         except (EpisodeError, BenchError) as e:
             self.fail(st, e)

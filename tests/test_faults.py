@@ -207,3 +207,22 @@ def test_a_row_left_in_a_dead_workers_pipe_counts(tmp_path):
     got = read_rows(tmp_path / "r" / "episodes.csv")
     assert [(r["status"], r["success"]) for r in got] == [("ok", "1")]
     assert 0 not in ex.workers and reader.closed
+
+
+def test_an_unreadable_init_state_file_is_the_episodes_error_not_a_dead_worker(tmp_path):
+    """A truncated LIBERO-Plus .pruned_init: the episode's row says so (phase reset), and the
+    worker lives on, instead of dying with a traceback read as 'process died'."""
+    import dataclasses
+
+    from bench.plan import RunConfig, plan
+    from bench.worker import Worker
+
+    bad = tmp_path / "task.pruned_init"
+    bad.write_bytes(b"PK\x03\x04 not a whole zip")
+    spec = dataclasses.replace(plan(RunConfig(policy="noop", suite="libero_goal", tasks=(2,),
+                                              episodes_per_task=1))[0],
+                               init_states_file=str(bad))
+    w = Worker("noop", {}, "openpi")
+    st = w.start(spec, 1)
+    assert st["row"]["status"] == "error" and st["obs"] is None
+    assert st["row"]["error"].startswith(f"reset: cannot load init states {bad}")
