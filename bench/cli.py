@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import datetime
+import dataclasses
+import re
 import sys
 
 from bench.errors import BenchError
+from bench.spec import short_hash
 
 
 def parse_value(v: str):
@@ -83,7 +85,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed-list", help="explicit seeds, e.g. 42,43 (overrides --seeds)")
     r.add_argument("--tasks", help="task ids, e.g. 0,3 or 0-4 (libero_plus and "
                    "libero_plus_sweep: the base LIBERO tasks, 0-9 in each suite)")
-    r.add_argument("--episodes-per-task", type=int, default=50)
+    r.add_argument("--episodes-per-task", type=int, help="LIBERO suites: init states per task "
+                   "(default 50, all of them)")
     r.add_argument("--protocol", help="openpi or fastwam (default: the policy's own)")
     r.add_argument("--max-steps", type=int)
     r.add_argument("--wait-steps", type=int)
@@ -93,7 +96,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--policy-arg", action="append", default=[], metavar="K=V")
     for flag in ("--checkpoint", "--stats", "--device", "--dtype", "--url"):
         r.add_argument(flag, help="passed to the policy")
-    r.add_argument("--out", help="run dir (default results/<policy>_<suite>_<timestamp>)")
+    r.add_argument("--out", help="run dir (default results/<policy>_<suite>_<hash of the config>, "
+                   "so the same command resumes the same dir)")
     r.add_argument("--workers", type=int, default=1)
     r.add_argument("--envs-per-worker", type=int, default=1)
     r.add_argument("--retries", type=int, default=2, help="retries of an infra error per episode")
@@ -159,6 +163,14 @@ PLUS_DEFAULTS = {"prompt_source": "clean", "episodes_per_level": 1}
 def liberoplus_extra(a, suite: str | None = None) -> dict:
     """The LIBERO-Plus options given; with ``suite``, one that suite does not read is an error."""
     out = {k: getattr(a, k) for k in PLUS_OPTIONS if getattr(a, k, None) not in (None, "clean")}
+    for k in ("limit", "sample", "episodes_per_level"):
+        if k in out and out[k] < 1:
+            raise BenchError(f"--{k.replace('_', '-')} must be >= 1, got {out[k]}")
+    for k in ("dimensions", "task_suites"):
+        names = [x.strip() for x in (out.get(k) or "").split(",") if x.strip()]
+        dup = sorted({x for x in names if names.count(x) > 1})
+        if dup:
+            raise BenchError(f"--{k.replace('_', '-')} lists {', '.join(dup)} more than once")
     if suite is not None:
         for k, suites in PLUS_OPTIONS.items():
             if k in out and suite not in suites and out[k] != PLUS_DEFAULTS.get(k):
@@ -179,8 +191,19 @@ def cmd_run(a) -> int:
         protocol.seed + i for i in range(a.seeds))
     if a.seeds < 1:
         raise BenchError(f"--seeds must be >= 1, got {a.seeds}")
-    if a.workers < 1:
-        raise BenchError(f"--workers must be >= 1, got {a.workers}")
+    if any(s < 0 for s in seeds):
+        raise BenchError(f"--seed-list must hold seeds >= 0, got {a.seed_list!r}")
+    if a.workers < 1 or a.envs_per_worker < 1:
+        raise BenchError(f"--workers and --envs-per-worker must be >= 1, got {a.workers} and "
+                         f"{a.envs_per_worker}")
+    if a.executor != "ray" and (a.ray_address or a.ray_policy_actors):
+        raise BenchError("--ray-address and --ray-policy-actors need --executor ray; add it "
+                         "(without it the run would start every worker on this machine)")
+    suite = canonical_suite(a.suite)
+    if a.episodes_per_task is not None and suite in ("libero_plus", "libero_plus_sweep"):
+        raise BenchError(f"--episodes-per-task does not apply to {suite} (" + (
+            "one episode per official variant, as upstream runs them; --sample or --limit "
+            "select variants" if suite == "libero_plus" else "use --episodes-per-level") + ")")
     if a.retries < 0 or a.episode_timeout <= 0:
         raise BenchError("--retries must be >= 0 and --episode-timeout > 0")
     pconf = {}
@@ -194,15 +217,18 @@ def cmd_run(a) -> int:
     cfg = RunConfig(
         policy=a.policy, suite=canonical_suite(a.suite), seeds=seeds, policy_config=pconf,
         tasks=int_list(a.tasks, "--tasks") if a.tasks else None,
-        episodes_per_task=a.episodes_per_task, protocol=a.protocol or pcls.protocol,
+        episodes_per_task=50 if a.episodes_per_task is None else a.episodes_per_task,
+        protocol=a.protocol or pcls.protocol,
         max_steps=a.max_steps,
         wait_steps=a.wait_steps if a.wait_steps is not None else ov.get("wait_steps"),
         replan_steps=a.replan_steps if a.replan_steps is not None else ov.get("replan_steps"),
         image_size=pcls.image_size if a.image_size is None else a.image_size,
         perturb=tuple(parse_perturb(p) for p in a.perturb),
         extra=liberoplus_extra(a, canonical_suite(a.suite)))
-    out = a.out or (f"results/{a.policy}_{cfg.suite}_"
-                    f"{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}")
+    # the default dir is named by the config, so running the same command again resumes it (and
+    # --shard I/N processes started apart meet in one dir); another config gets another dir
+    out = a.out or "results/{}_{}_{}".format(re.sub(r"[^A-Za-z0-9._-]", "_", a.policy),
+                                              cfg.suite, short_hash(dataclasses.asdict(cfg), 8))
     shard = None
     if a.shard:
         try:
@@ -246,7 +272,9 @@ def cmd_list(a) -> int:
         from bench.listing import list_suite
 
         tasks = int_list(a.tasks, "--tasks") if a.tasks else None
-        print(list_suite(a.suite, liberoplus_extra(a), tasks))
+        from bench.suites import canonical_suite
+
+        print(list_suite(a.suite, liberoplus_extra(a, canonical_suite(a.suite)), tasks))
     return 0
 
 

@@ -18,12 +18,21 @@ def list_suite(suite: str, extra: dict, tasks=None) -> str:
         counts = collections.Counter((v["task_suite"], v["dimension"]) for v in vs)
         suites = [s for s in PLUS_SUITES if any(c[0] == s for c in counts)]
         return table(suites, list(DIMENSIONS), counts)
+    if suite == "libero_plus_sweep":
+        from bench.liberoplus import DIMENSIONS, PLUS_SUITES, sweep_plan
+        from bench.plan import RunConfig
+
+        specs = sweep_plan(RunConfig(policy="noop", suite=suite, tasks=tasks, extra=extra))
+        counts = collections.Counter((s.task_suite, s.dimension) for s in specs)
+        suites = [s for s in PLUS_SUITES if any(c[0] == s for c in counts)]
+        return table(suites, list(DIMENSIONS), counts)
     if suite in LIBERO_SUITES:
         listed = suite_tasks(suite)
         lines = [f"{suite}: {len(listed)} tasks x 50 init states"]
         lines += [f"  {listed[i].task_id:2d}  {listed[i].language}" for i in task_ids(suite, tasks)]
         return "\n".join(lines)
-    raise BenchError(f"Unknown suite {suite!r} for list; try libero_plus or a LIBERO suite")
+    raise BenchError(f"Unknown suite {suite!r} for list; try libero_plus, libero_plus_sweep or a "
+                     "LIBERO suite")
 
 
 def table(rows: list[str], cols: list[str], counts) -> str:

@@ -29,12 +29,19 @@ def policy_class(name: str):
     if ":" in name and name not in POLICIES:
         import importlib
 
+        from policies.base import Policy
+
         module, _, attr = name.partition(":")
         try:
-            return getattr(importlib.import_module(module), attr)
-        except (ImportError, AttributeError) as e:
-            raise BenchError(f"Cannot load policy {name!r}: {e}. Give a registered name "
-                             f"({', '.join(POLICIES.names())}) or an importable module:Class") from None
+            cls = getattr(importlib.import_module(module), attr)
+        except Exception as e:  # ImportError, AttributeError, or whatever the module raised
+            raise BenchError(f"Cannot load policy {name!r}: {type(e).__name__}: {e}. Give a "
+                             f"registered name ({', '.join(POLICIES.names())}) or an importable "
+                             "module:Class") from None
+        if not (isinstance(cls, type) and issubclass(cls, Policy)):
+            raise BenchError(f"{name!r} is not a policy (a subclass of policies.base.Policy); "
+                             "give a registered name or a module:Class that subclasses it")
+        return cls
     return POLICIES.get(name)
 
 

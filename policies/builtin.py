@@ -15,8 +15,8 @@ class NoopPolicy(Policy):
     name = "noop"
     needs_images = False
 
-    def __init__(self, chunk: int = 5, **config):
-        super().__init__(chunk=int(chunk), **config)
+    def __init__(self, chunk: int = 5):
+        super().__init__(chunk=int(chunk))
         self.chunk = int(chunk)
 
     def act(self, obs):
@@ -28,9 +28,8 @@ class RandomPolicy(Policy):
 
     name = "random"
 
-    def __init__(self, scale: float = 1.0, chunk: int = 5, seed_offset: int = 0, **config):
-        super().__init__(scale=float(scale), chunk=int(chunk), seed_offset=int(seed_offset),
-                         **config)
+    def __init__(self, scale: float = 1.0, chunk: int = 5, seed_offset: int = 0):
+        super().__init__(scale=float(scale), chunk=int(chunk), seed_offset=int(seed_offset))
         if not 0 < float(scale) <= 1:
             raise ValueError(f"scale must be in (0, 1], got {scale}")
         self.scale, self.chunk, self.seed_offset = float(scale), int(chunk), int(seed_offset)

@@ -136,9 +136,9 @@ class ScriptedPolicy(Policy):
     image_size = 64
 
     def __init__(self, chunk: int = 5, gain: float = 0.8, hover: float = 0.08,
-                 clearance: float = 0.06, tol: float = 0.008, **config):
+                 clearance: float = 0.06, tol: float = 0.008):
         super().__init__(chunk=int(chunk), gain=float(gain), hover=float(hover),
-                         clearance=float(clearance), tol=float(tol), **config)
+                         clearance=float(clearance), tol=float(tol))
         if int(chunk) < 1:
             raise ValueError(f"chunk must be >= 1, got {chunk}")
         self.chunk, self.gain = int(chunk), float(gain)

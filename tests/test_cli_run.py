@@ -90,6 +90,17 @@ def test_kill_9_then_resume_completes_exactly_the_missing(tmp_path):
     (["--sample", "3"], "--sample applies to --suite libero_plus only"),
     (["--levels", "1-2"], "--levels applies to --suite libero_plus_sweep only"),
     (["--suite", "libero_plus", "--perturb", "noise:level=5"], "--perturb does not apply"),
+    (["--suite", "libero_plus", "--episodes-per-task", "2"], "--episodes-per-task does not apply"),
+    (["--suite", "libero_plus_sweep", "--episodes-per-task", "2"], "--episodes-per-level"),
+    (["--suite", "libero_plus", "--limit", "0"], "--limit must be >= 1, got 0"),
+    (["--suite", "libero_plus", "--sample", "-5"], "--sample must be >= 1"),
+    (["--suite", "libero_plus", "--dimensions", "camera,camera"], "camera more than once"),
+    (["--ray-address", "127.0.0.1:6379"], "need --executor ray"),
+    (["--envs-per-worker", "0"], "--envs-per-worker must be >= 1"),
+    (["--seed-list", "-1"], "seeds >= 0"),
+    (["--policy", "json:JSONDecoder"], "is not a policy"),
+    (["--policy", ".x:Y"], "Cannot load policy '.x:Y'"),
+    (["--policy-arg", "sclae=0.5"], "unexpected keyword argument 'sclae'"),
 ])
 def test_bad_input_is_one_line(tmp_path, args, msg):
     base = {"--policy": "random", "--suite": "libero_spatial", "--tasks": "0"}
@@ -192,3 +203,22 @@ def test_envs_per_worker_steps_in_lockstep_with_one_batched_call(tmp_path):
         for key, checksum in c["images"].items():
             first.setdefault(key, checksum)
     assert len(set(first.values())) == 2  # two envs, two different scenes' frames (init 0 / 1)
+
+
+def test_the_same_command_without_out_resumes_the_same_dir(tmp_path):
+    """The default run dir is named by the config: rerunning the command finds its rows; another
+    config gets another dir."""
+    args = ["run", "--policy", "random", "--suite", "libero_goal", "--tasks", "2",
+            "--episodes-per-task", "1", *FAST]
+    first = subprocess.run(bench_cmd(*args), cwd=tmp_path, capture_output=True, text=True,
+                           timeout=300)
+    assert first.returncode == 0, first.stderr
+    again = subprocess.run(bench_cmd(*args), cwd=tmp_path, capture_output=True, text=True,
+                           timeout=300)
+    assert again.returncode == 0 and "1 already finished" in again.stderr, again.stderr
+    dirs = sorted(p.name for p in (tmp_path / "results").iterdir())
+    assert len(dirs) == 1 and dirs[0].startswith("random_libero_goal_")
+    other = subprocess.run(bench_cmd(*args, "--seeds", "2"), cwd=tmp_path, capture_output=True,
+                           text=True, timeout=300)
+    assert other.returncode == 0, other.stderr
+    assert len(list((tmp_path / "results").iterdir())) == 2

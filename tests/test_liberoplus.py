@@ -47,6 +47,16 @@ def test_bench_list_equals_protocol_table():
     assert "| all | 1599 | 1550 | 1537 | 1142 | 1076 | 1601 | 1525 | 10030 |" in p.stdout
 
 
+def test_bench_list_counts_the_sweep_and_refuses_options_of_other_suites():
+    p = run_bench("list", "--suite", "libero_plus_sweep", "--tasks", "0", "--levels", "1-2",
+                  "--dimensions", "camera,noise", check=True)
+    assert "| libero_spatial | 2 | 0 | 0 | 0 | 0 | 2 | 0 | 4 |" in p.stdout
+    assert "| all | 8 | 0 | 0 | 0 | 0 | 8 | 0 | 16 |" in p.stdout
+    p = run_bench("list", "--suite", "libero_spatial", "--dimensions", "camera")
+    assert p.returncode == 2 and "--dimensions applies to --suite libero_plus" in p.stderr
+    assert "Traceback" not in p.stderr
+
+
 def test_every_variant_has_a_base_libero_task():
     from bench.suites import suite_tasks
 
