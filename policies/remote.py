@@ -144,7 +144,7 @@ class RemotePolicy(Policy):
             except InvalidStatus as e:  # 401 / 403 etc.: retrying will not help
                 raise BenchError(f"server {self.url} rejected the connection: HTTP "
                                  f"{e.response.status_code} (wrong or missing API key?)") from None
-            except BenchError:
+            except (BenchError, EpisodeError):  # refused, or another server: retrying won't help
                 raise
             except codec.DecodeError as e:
                 raise BenchError(f"server {self.url} sent malformed metadata: {e}") from None

@@ -255,8 +255,9 @@ def test_a_reconnect_that_finds_another_server_fails_instead_of_mixing_rows():
         srv.stop()
     srv2 = scripted_on(srv.port, [codec.encode({"actions": np.zeros((5, 7))})], name="other")
     try:
-        with pytest.raises(EpisodeError, match="server at .* changed"):
+        with pytest.raises(EpisodeError, match="^policy: the server at .* changed") as e:
             pol.reset(EP)
+        assert "cannot connect" not in str(e.value)  # refused at once, not retried
         assert pol.metadata()["server"] == {"name": "fake"}
     finally:
         srv2.stop()
