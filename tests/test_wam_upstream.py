@@ -48,7 +48,7 @@ def test_dreamwam_upstream_path(upstream, tmp_path, name, latent_frames):
     assert build["name"] == ("dreamwam_uncond" if name.endswith("uncond") else "dreamwam_joint")
     assert {"event": "load", "path": str(ckpt), "strict": True} in dreamwam.CALLS
     pol.reset(EpisodeInfo("k", "libero_spatial", 0, "stack the blocks", 42, 0))
-    assert pol.act(_obs()).shape == (10, 7)
+    assert pol.act(_obs()).shape == (32, 7)  # the whole chunk; the loop executes 10
     call = dreamwam.CALLS[-1]
     # upstream hands (9 - 1)//4 + 1 = 3 latent frames to both settings; uncond ignores them
     assert call["num_video_latent_frames"] == latent_frames and call["num_steps"] == 10
