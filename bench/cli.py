@@ -215,7 +215,7 @@ def cmd_run(a) -> int:
     # A policy may map its own knobs (e.g. wait_steps=...) onto the protocol; flags win.
     ov = getattr(pcls, "protocol_overrides", lambda c: {})(pconf)
     cfg = RunConfig(
-        policy=a.policy, suite=canonical_suite(a.suite), seeds=seeds, policy_config=pconf,
+        policy=a.policy, suite=suite, seeds=seeds, policy_config=pconf,
         tasks=int_list(a.tasks, "--tasks") if a.tasks else None,
         episodes_per_task=50 if a.episodes_per_task is None else a.episodes_per_task,
         protocol=a.protocol or pcls.protocol,
@@ -224,7 +224,7 @@ def cmd_run(a) -> int:
         replan_steps=a.replan_steps if a.replan_steps is not None else ov.get("replan_steps"),
         image_size=pcls.image_size if a.image_size is None else a.image_size,
         perturb=tuple(parse_perturb(p) for p in a.perturb),
-        extra=liberoplus_extra(a, canonical_suite(a.suite)))
+        extra=liberoplus_extra(a, suite))
     # the default dir is named by the config, so running the same command again resumes it (and
     # --shard I/N processes started apart meet in one dir); another config gets another dir
     out = a.out or "results/{}_{}_{}".format(re.sub(r"[^A-Za-z0-9._-]", "_", a.policy),

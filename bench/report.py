@@ -82,7 +82,8 @@ class Run:
             if c.get("max_steps") is not None and c.get("suite") in proto.max_steps and \
                     c["max_steps"] == proto.max_steps[c["suite"]]:
                 c["max_steps"] = None
-        server = _read_json(self.path / POLICY).get("server")
+        pol = _read_json(self.path / POLICY)
+        server = pol.get("server")
         return {**{k: c.get(k) for k in IDENTITY_KEYS},
                 # a remote policy: the metadata frame of the server behind the URL
                 **({"server": server} if server is not None else {}),
@@ -91,7 +92,7 @@ class Run:
                 **{f"versions.{k}": v for k, v in (self.manifest.get("fingerprint") or {}).items()},
                 # the files the policy loaded (policy.json): a retrained checkpoint at one path
                 **{f"versions.file.{k}": v.get("sha256_ends") for k, v in
-                   (_read_json(self.path / POLICY).get("files") or {}).items()
+                   (pol.get("files") or {}).items()
                    if isinstance(v, dict)}}
 
 
