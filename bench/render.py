@@ -43,3 +43,35 @@ def setup_gl() -> str:
             os.environ["PYOPENGL_PLATFORM"] = backend
             return backend
     raise DependencyNotInstalled(HINT)
+
+
+_GL_INFO: list = []
+
+
+def gl_info() -> str | None:
+    """The OpenGL implementation this process renders with, "vendor | renderer | version", read
+    from a context made the way robosuite makes its own (its GLContext, the default device).
+
+    MUJOCO_GL names only the window-system layer: EGL on llvmpipe and EGL on an NVIDIA driver, or
+    two Mesa builds, rasterize differently, so a policy sees other pixels. None when no context
+    can be made here (the run itself then fails at its first render with the real error)."""
+    if not _GL_INFO:
+        _GL_INFO.append(_read_gl_info())
+    return _GL_INFO[0]
+
+
+def _read_gl_info() -> str | None:
+    try:
+        from OpenGL import GL
+        from robosuite.utils.binding_utils import GLContext
+
+        ctx = GLContext(max_width=8, max_height=8, device_id=-1)
+        try:
+            ctx.make_current()
+            parts = [GL.glGetString(k) for k in (GL.GL_VENDOR, GL.GL_RENDERER, GL.GL_VERSION)]
+        finally:
+            ctx.free()
+    except Exception:  # noqa: BLE001 - any failure means "cannot tell", never a crash here
+        return None
+    return " | ".join(p.decode(errors="replace") if isinstance(p, bytes) else str(p)
+                      for p in parts)

@@ -196,6 +196,7 @@ class RunDir:
         self._lock_fds: list[int] = []
         self.created = False  # open() made the directory
         self._policy_checked = False  # check_policy accepted a first identity in this process
+        self._keys_checked: set[str] = set()  # the same for check_fingerprint_key
 
     def open(self, config: dict, manifest_extra: dict) -> dict[str, dict]:
         """Lock, check or write the manifest, repair a torn line; return existing rows by key."""
@@ -283,6 +284,25 @@ class RunDir:
         manifest = {"config": config, "created": _now(), **manifest_extra}
         atomic_write(self.path / MANIFEST, json.dumps(manifest, indent=2, sort_keys=True,
                                                       default=str))
+
+    def check_fingerprint_key(self, key: str, value, who: str) -> None:
+        """A fingerprint entry known only once a worker runs (the GL implementation of Ray
+        actors): the first value is recorded in the manifest, another one is refused. A dir with
+        no rows yet takes the new value at this process's first check, like check_policy."""
+        first = key not in self._keys_checked
+        self._keys_checked.add(key)
+        mpath = self.path / MANIFEST
+        manifest = json.loads(mpath.read_text())
+        fp = manifest.setdefault("fingerprint", {})
+        if key in fp and fp[key] != value and not (first and not self.shard
+                                                    and not self._has_rows()):
+            raise SpecMismatch(
+                f"{who} runs in another environment than {self.path} was written in ({key}: run "
+                f"dir {fp[key]!r}, worker {value!r}); rows from different renderers must not mix: "
+                "give every node the same GL driver, or pass a new --out")
+        if fp.get(key, object()) != value:
+            fp[key] = value
+            atomic_write(mpath, json.dumps(manifest, indent=2, sort_keys=True, default=str))
 
     def check_policy(self, identity: dict) -> None:
         """Keep the first worker's policy identity in policy.json; refuse another one, so a

@@ -115,7 +115,8 @@ def run(cfg: RunConfig, opts: ExecOptions) -> Summary:
 
     setup_gl()  # the renderer is part of the environment fingerprint
     manifest["renderer"] = os.environ.get("MUJOCO_GL")
-    manifest["fingerprint"] = fingerprint()
+    # on Ray the actors render, not this process: their GL implementation is recorded by the first
+    manifest["fingerprint"] = fingerprint(gl=opts.executor != "ray")
     done = rd.open(cfg.as_dict(), manifest)
     try:
         if done and not set(done) & set(keys):

@@ -1,5 +1,6 @@
 """--executor ray on a local Ray instance started by the test: same rows as the local executor."""
 
+import json
 import os
 import secrets
 import shutil
@@ -61,11 +62,42 @@ def test_ray_executor_matches_local_and_resumes(tmp_path, ray_cluster):
     p = run_bench(*common, "--out", str(tmp_path / "ray"), "--executor", "ray",
                   "--ray-address", ray_cluster, check=True)
     assert "3 already finished" in p.stderr and len(rows(tmp_path / "ray")) == 3
+    # Both manifests name the GL implementation that drew the rows: the parent's for the local
+    # executor, the first actor's for Ray (its driver renders nothing).
+    man = lambda d: json.loads((tmp_path / d / "manifest.json").read_text())  # noqa: E731
+    assert man("ray")["fingerprint"]["gl"] == man("local")["fingerprint"]["gl"]
+    assert "llvmpipe" in man("ray")["fingerprint"]["gl"] or os.environ.get("MUJOCO_GL") != "egl"
     # The same report from either executor.
     a = run_bench("report", str(tmp_path / "local"), check=True).stdout
     b = run_bench("report", str(tmp_path / "ray"), check=True).stdout
     assert "| 3 / 3 | 0 | complete |" in b
     assert a.replace(str(tmp_path / "local"), "RUN") == b.replace(str(tmp_path / "ray"), "RUN")
+
+
+def test_rows_from_another_gl_implementation_are_refused(tmp_path, ray_cluster):
+    """A run dir drawn on one GL implementation takes no rows from actors on another: the check
+    runs on the actors' own renderer, and the refusal leaves every file as it was."""
+    out = tmp_path / "r"
+    common = ["run", "--policy", "random", "--suite", "libero_goal", "--tasks", "2",
+              "--episodes-per-task", "2", *FAST, "--out", str(out)]
+    ray = ["--executor", "ray", "--ray-address", ray_cluster]
+    run_bench(*common, *ray, check=True, timeout=600)
+    # as if the run had been stopped after its first episode on a node with another driver
+    csv = out / "episodes.csv"
+    lines = csv.read_text().splitlines(keepends=True)
+    csv.write_text("".join(lines[:-1]))
+    m = json.loads((out / "manifest.json").read_text())
+    m["fingerprint"]["gl"] = "NVIDIA Corporation | NVIDIA H100 80GB HBM3/PCIe/SSE2 | 4.6.0"
+    (out / "manifest.json").write_text(json.dumps(m, indent=2, sort_keys=True))
+    files = lambda: {p.name: p.read_bytes() for p in out.iterdir()  # noqa: E731
+                     if p.is_file() and not p.name.startswith(".")}  # .lock: the holder's pid
+    before = files()
+    for executor in (ray, []):
+        p = run_bench(*common, *executor, timeout=600)
+        err = [ln for ln in p.stderr.splitlines() if ln.startswith("error:")]
+        assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
+        assert len(err) == 1 and "another environment" in err[0] and "NVIDIA" in err[0], err
+        assert files() == before
 
 
 def test_a_worker_that_cannot_start_is_one_line(tmp_path, ray_cluster):
@@ -119,7 +151,13 @@ def test_fingerprint_mismatch_is_refused():
     from bench.ray_executor import check_fingerprint, fingerprint
 
     mine = fingerprint()
+    # the GL implementation read from a real context, not just the MUJOCO_GL name
+    assert mine["gl"] and mine["gl"].count(" | ") == 2, mine
+    assert "gl" not in fingerprint(gl=False)
     check_fingerprint(mine, dict(mine))
+    check_fingerprint(mine, {**mine, "gl": "NVIDIA | H100 | 4.6"}, skip=("gl",))
+    with pytest.raises(BenchError, match="gl"):
+        check_fingerprint(mine, {**mine, "gl": "NVIDIA | H100 | 4.6"})
     with pytest.raises(BenchError, match="different environment.*mujoco"):
         check_fingerprint(mine, {**mine, "mujoco": "3.1.0"})
     with pytest.raises(BenchError, match="renderer"):

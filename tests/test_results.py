@@ -89,6 +89,41 @@ def test_other_environment_is_refused(tmp_path):
     rd.close()
 
 
+def test_a_key_known_only_once_a_worker_runs_is_recorded_then_enforced(tmp_path):
+    """Ray actors report the GL implementation they render with: the first is written into the
+    manifest, another one is refused once rows exist, and the refusal changes nothing."""
+    path = tmp_path / "r"
+    rd = RunDir(path)
+    rd.open({"a": 1}, {"fingerprint": {"mujoco": "3.3.2"}})
+    rd.check_fingerprint_key("gl", "Mesa | llvmpipe | 4.5", "worker 0")
+    assert json.loads((path / "manifest.json").read_text())["fingerprint"] == {
+        "mujoco": "3.3.2", "gl": "Mesa | llvmpipe | 4.5"}
+    rd.check_fingerprint_key("gl", "Mesa | llvmpipe | 4.5", "worker 1")  # the same: fine
+    rd.append(make_row(0))
+    rd.close()
+    before = {p.name: p.read_bytes() for p in path.iterdir() if p.is_file()}
+    rd = RunDir(path)
+    rd.open({"a": 1}, {"fingerprint": {"mujoco": "3.3.2"}})
+    with pytest.raises(SpecMismatch, match=r"worker 3 runs in another environment.*gl: run dir "
+                                           r"'Mesa \| llvmpipe \| 4.5', worker 'NVIDIA"):
+        rd.check_fingerprint_key("gl", "NVIDIA | H100 | 4.6", "worker 3")
+    rd.close()
+    after = {p.name: p.read_bytes() for p in path.iterdir() if p.is_file()}
+    assert after == before
+    # no rows yet: the first worker of this process sets it anew (a failed start left it)
+    rd = RunDir(tmp_path / "s")
+    rd.open({"a": 1}, {})
+    rd.check_fingerprint_key("gl", "X", "worker 0")
+    rd.close()
+    rd = RunDir(tmp_path / "s")
+    rd.open({"a": 1}, {})
+    rd.check_fingerprint_key("gl", "Y", "worker 0")
+    with pytest.raises(SpecMismatch, match="worker 1 runs in another environment"):
+        rd.check_fingerprint_key("gl", "X", "worker 1")  # but a second one may not differ
+    rd.close()
+    assert json.loads((tmp_path / "s" / "manifest.json").read_text())["fingerprint"]["gl"] == "Y"
+
+
 def test_a_value_spelled_differently_is_another_config(tmp_path):
     """1 and 1.0 hash to different episode keys, so a resume must not take one for the other
     (it would rerun the whole plan into the same dir)."""
