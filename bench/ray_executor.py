@@ -150,38 +150,55 @@ class RayExecutor(LocalExecutor):
             self.groups.setdefault(s.scene, collections.deque()).append(s)
         self.progress = Progress(len(todo), self.opts.quiet)
         self.actors, self.inflight = {}, {}
+        self.pending = {}  # wid -> (actor, fingerprint ref, identity ref, started): replacements
+        self._state, self.last_loss = {}, ""
         mine = fingerprint(gl=False)  # the driver renders nothing: "gl" comes from the actors
         remaining = len(todo)
         try:
             for _ in range(max(1, min(self.opts.workers, len(todo)))):
-                self.spawn_actor(mine)
+                self.admit(*self.start_actor(), mine)
             while remaining:
                 for wid in list(self.actors):
                     if wid not in {v[0] for v in self.inflight.values()}:
                         self.dispatch(wid)
-                if not self.inflight:
+                if not self.inflight and not self.pending:
                     break
-                ready, _ = ray.wait(list(self.inflight), num_returns=1, timeout=1.0)
+                if self.inflight:
+                    ready, _ = ray.wait(list(self.inflight), num_returns=1, timeout=1.0)
+                else:  # every worker lost, replacements starting
+                    ready = []
+                    time.sleep(0.5)
                 for ref in ready:
                     remaining -= self.collect(ref, mine)
                 remaining -= self.watchdog(mine)
+                self.check_pending(mine)
+                if remaining and not self.actors and not self.pending:
+                    raise BenchError(
+                        f"every Ray env worker was lost and none could be replaced "
+                        f"({self.last_loss}); {remaining} episodes were not run; the rows so far "
+                        "are kept: fix the cluster and rerun the same command to resume")
         finally:
-            for a in list(self.actors.values()):
+            for a in [*self.actors.values(), *(p[0] for p in self.pending.values())]:
                 ray.kill(a)
             for a in self.policy_actors:
                 ray.kill(a)
 
-    def spawn_actor(self, mine: dict) -> None:
+    def start_actor(self):
         wid = self.next_wid
         self.next_wid += 1
         pol = self.policy_actors[wid % len(self.policy_actors)] if self.policy_actors else None
         actor = self.EnvActor.options(num_cpus=1).remote(self.args, wid, pol)
+        return wid, actor, actor.fingerprint.remote(), actor.policy_identity.remote(), time.time()
+
+    def admit(self, wid, actor, fp_ref, id_ref, started, mine: dict) -> None:
+        """Wait for a started env actor, check its environment and policy, and take it on; on
+        any failure kill it and raise a one-line BenchError."""
+        left = max(0.0, START_TIMEOUT_S - (time.time() - started))
         try:
-            theirs = self.ray.get(actor.fingerprint.remote(), timeout=START_TIMEOUT_S)
+            theirs = self.ray.get(fp_ref, timeout=left)
             check_fingerprint(mine, theirs, skip=("gl",))
             self.rd.check_fingerprint_key("gl", theirs.get("gl"), f"Ray env worker {wid}")
-            self.rd.check_policy(self.ray.get(actor.policy_identity.remote(),
-                                              timeout=START_TIMEOUT_S))
+            self.rd.check_policy(self.ray.get(id_ref, timeout=left))
         except BenchError:
             self.ray.kill(actor)
             raise
@@ -197,8 +214,23 @@ class RayExecutor(LocalExecutor):
             self.ray.kill(actor)
             raise BenchError(startup_error(str(e))) from None
         self.actors[wid] = actor
-        self._state = getattr(self, "_state", {})
         self._state[wid] = {"scene": None, "since": None}
+
+    def check_pending(self, mine: dict) -> None:
+        """Take on the replacement actors that have started; a replacement that cannot start
+        (its node is gone, the cluster has no CPU left, it fails its checks) is given up with a
+        warning and the sweep goes on with the workers it has. The loop never blocks on one."""
+        for wid, (actor, fp_ref, id_ref, started) in list(self.pending.items()):
+            done, _ = self.ray.wait([fp_ref, id_ref], num_returns=2, timeout=0)
+            if len(done) < 2 and time.time() - started < START_TIMEOUT_S:
+                continue
+            del self.pending[wid]
+            try:
+                self.admit(wid, actor, fp_ref, id_ref, started, mine)
+            except BenchError as e:
+                self.last_loss = f"replacement worker {wid}: {e}"
+                print(f"warning: gave up replacing a Ray worker: {e}; going on with "
+                      f"{len(self.actors)} workers", file=sys.stderr)
 
     def dispatch(self, wid: int) -> None:
         batch = self.take_batch(self._state[wid])
@@ -231,10 +263,13 @@ class RayExecutor(LocalExecutor):
     def lost(self, wid, batch, t0, reason, mine) -> int:
         self.ray.kill(self.actors.pop(wid))
         self._state.pop(wid, None)
+        self.last_loss = f"worker {wid}: {reason}"
         settled = sum(self.infra_error(spec, reason, wid, t0) for spec in batch)
         if any(self.groups.values()):
-            self.spawn_actor(mine)
-        print(f"warning: replaced Ray worker {wid}: {reason}", file=sys.stderr)
+            new = self.start_actor()
+            self.pending[new[0]] = new[1:]
+            print(f"warning: replacing Ray worker {wid} with {new[0]}: {reason}",
+                  file=sys.stderr)
         return settled
 
 

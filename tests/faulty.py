@@ -68,6 +68,18 @@ class CrashOncePolicy(_OncePer):
         return super().act(obs)
 
 
+class CrashThenUnloadablePolicy(CrashOncePolicy):
+    """Kills its worker once; after that it can no longer be loaded (as on a node that lost its
+    GPU or its checkpoint mount), so the worker started in its place fails to start."""
+
+    name = "crash_then_unloadable"
+
+    def __init__(self, marker_dir: str, bad_init: int = 0, **config):
+        if any(Path(marker_dir).glob(f"{self.name}-*")):
+            raise RuntimeError("injected: the policy cannot be loaded any more")
+        super().__init__(marker_dir, bad_init, **config)
+
+
 class HangOncePolicy(_OncePer):
     name = "hang_once"
 

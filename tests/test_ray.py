@@ -1,5 +1,6 @@
 """--executor ray on a local Ray instance started by the test: same rows as the local executor."""
 
+import csv
 import json
 import os
 import secrets
@@ -98,6 +99,54 @@ def test_rows_from_another_gl_implementation_are_refused(tmp_path, ray_cluster):
         assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
         assert len(err) == 1 and "another environment" in err[0] and "NVIDIA" in err[0], err
         assert files() == before
+
+
+def test_a_lost_worker_is_replaced_and_its_episode_retried(tmp_path, ray_cluster):
+    out = tmp_path / "r"
+    p = run_bench("run", "--policy", "tests.faulty:CrashOncePolicy", "--policy-arg",
+                  f"marker_dir={tmp_path}", "--suite", "libero_goal", "--tasks", "2",
+                  "--episodes-per-task", "3", *FAST, "--out", str(out), "--executor", "ray",
+                  "--ray-address", ray_cluster, timeout=600)
+    assert p.returncode == 0, p.stderr
+    assert "warning: replacing Ray worker 0 with 1: worker: Ray actor died" in p.stderr
+    rs = rows(out)
+    assert sorted(int(r["init_state"]) for r in rs) == [0, 1, 2]
+    assert all(r["status"] == "ok" for r in rs)
+    assert [r["attempt"] for r in rs if r["init_state"] == "0"] == ["2"]
+    att = list(csv.DictReader(open(out / "attempts.csv")))
+    assert len(att) == 1 and att[0]["error"].startswith("worker: Ray actor died")
+
+
+def test_a_replacement_that_cannot_start_leaves_the_sweep_to_the_others(tmp_path, ray_cluster):
+    """A node lost mid-sweep must not end a 20,000-episode sweep: the replacement that cannot
+    start is given up with a warning and the remaining worker finishes the plan. With no worker
+    left, the run stops with one line and keeps every row so far."""
+    args = ["run", "--policy", "tests.faulty:CrashThenUnloadablePolicy", "--suite",
+            "libero_goal", "--tasks", "2", *FAST, "--executor", "ray", "--ray-address",
+            ray_cluster]
+    out = tmp_path / "two"
+    (tmp_path / "m2").mkdir()
+    p = run_bench(*args, "--policy-arg", f"marker_dir={tmp_path / 'm2'}", "--episodes-per-task",
+                  "4", "--workers", "2", "--out", str(out), timeout=600)
+    assert p.returncode == 0, p.stderr
+    assert "warning: gave up replacing a Ray worker: " in p.stderr, p.stderr
+    assert "the policy cannot be loaded any more; going on with 1 workers" in p.stderr
+    rs = rows(out)
+    assert sorted(int(r["init_state"]) for r in rs) == [0, 1, 2, 3]
+    assert all(r["status"] == "ok" for r in rs)
+    assert [r["attempt"] for r in rs if r["init_state"] == "0"] == ["2"]
+
+    out = tmp_path / "one"
+    (tmp_path / "m1").mkdir()
+    p = run_bench(*args, "--policy-arg", f"marker_dir={tmp_path / 'm1'}", "--episodes-per-task",
+                  "2", "--workers", "1", "--out", str(out), timeout=600)
+    err = [ln for ln in p.stderr.splitlines() if ln.startswith("error:")]
+    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
+    assert len(err) == 1 and "every Ray env worker was lost" in err[0], err
+    assert "2 episodes were not run" in err[0] and "rerun the same command" in err[0]
+    att = list(csv.DictReader(open(out / "attempts.csv")))
+    assert len(att) == 1 and att[0]["error"].startswith("worker: Ray actor died")
+    assert (out / "manifest.json").is_file() and not rows(out)
 
 
 def test_a_worker_that_cannot_start_is_one_line(tmp_path, ray_cluster):
