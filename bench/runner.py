@@ -207,6 +207,7 @@ class LocalExecutor:
         self.groups = groups
         self.progress = Progress(len(todo), self.opts.quiet)
         n = max(1, min(self.opts.workers, len(todo)))
+        self.n_initial, self.last_loss = n, ""  # workers with wid >= n replace lost ones
         for _ in range(n):
             self.spawn()
         remaining = len(todo)
@@ -229,6 +230,11 @@ class LocalExecutor:
                 if not ready or time.monotonic() - health_at > 1.0:
                     remaining -= self.check_health()
                     health_at = time.monotonic()
+                if remaining and not self.workers:
+                    raise BenchError(
+                        f"every worker was lost and none could be replaced ({self.last_loss}); "
+                        f"{remaining} episodes were not run; the rows so far are kept: fix the "
+                        "cause and rerun the same command to resume")
         finally:
             for w in self.workers.values():
                 try:
@@ -288,10 +294,18 @@ class LocalExecutor:
         if w is None:
             return 0
         if kind == "ready":
-            self.rd.check_policy(payload["policy"])  # the same policy as the rows already here
+            try:
+                self.rd.check_policy(payload["policy"])  # the same policy as the rows here
+            except BenchError as e:
+                if wid < self.n_initial:
+                    raise
+                self.give_up(wid, str(e))
+                return 0
             w["ready"] = True
         elif kind == "fatal":
-            raise BenchError(payload)
+            if wid < self.n_initial:  # a start that fails: the config, the policy, the machine
+                raise BenchError(payload)
+            self.give_up(wid, payload)
         elif kind == "start":
             w["since"] = time.time()
         elif kind == "row":
@@ -327,6 +341,22 @@ class LocalExecutor:
                    wall_s=round(time.time() - since, 3), finished_at=finished_at())
         return self.record(spec, row)
 
+    def give_up(self, wid: int, why: str) -> None:
+        """A worker started in place of a lost one could not start (its policy no longer loads:
+        a GPU still full, a mount gone): the sweep goes on with the workers it has. It holds no
+        spec (specs go only to ready workers). The run loop stops once none is left."""
+        w = self.workers.pop(wid, None)
+        if w is None:
+            return
+        w["proc"].kill()
+        w["proc"].join(timeout=10)
+        if w["conn"] is not None:
+            w["conn"].close()
+            w["conn"] = None
+        self.last_loss = f"replacement worker {wid}: {why}"
+        print(f"warning: gave up replacing a worker: {why}; going on with {len(self.workers)} "
+              "workers", file=sys.stderr)
+
     def drain(self, w: dict) -> int:
         """Read what a dead or killed worker left in its pipe, then close it. A message cut
         off half-way (killed mid-write) reads as EOF: only that worker's pipe is lost."""
@@ -358,12 +388,19 @@ class LocalExecutor:
             else:
                 reason = f"worker: process died (exit code {w['proc'].exitcode})"
             settled += self.drain(w)  # what it wrote before it went counts (a row, a fatal)
+            if wid not in self.workers:  # its "fatal" made handle() give it up
+                continue
             del self.workers[wid]
+            self.last_loss = f"worker {wid}: {reason}"
             for spec in w["specs"].values():
                 settled += self.infra_error(spec, reason, wid, w["since"])
             if not w["ready"] and not w["specs"]:
-                raise BenchError(f"a worker died while starting ({reason}); run with --workers 1 "
-                                 "to see its error")
+                if wid < self.n_initial:
+                    raise BenchError(f"a worker died while starting ({reason}); run with "
+                                     "--workers 1 to see its error")
+                print(f"warning: gave up replacing a worker: it died while starting ({reason}); "
+                      f"going on with {len(self.workers)} workers", file=sys.stderr)
+                continue
             if any(self.groups.values()) or any(x["specs"] for x in self.workers.values()):
                 self.spawn()
         return settled

@@ -75,6 +75,35 @@ def test_worker_killed_mid_episode_is_replaced_and_retried(tmp_path):
     assert len(att) == 1 and att[0]["error"].startswith("worker: process died (exit code -9)")
 
 
+def test_a_replacement_that_cannot_start_leaves_the_sweep_to_the_others(tmp_path):
+    """The worker started in place of a crashed one cannot load the policy (a GPU still full, a
+    mount gone): the sweep goes on with the other worker, not stopped. With none left it stops
+    with one line and keeps every row so far."""
+    out = tmp_path / "two"
+    (tmp_path / "m2").mkdir()
+    p = run_bench(*base(out, "tests.faulty:CrashThenUnloadablePolicy", 4, "--policy-arg",
+                        f"marker_dir={tmp_path / 'm2'}", "--workers", "2"), timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert ("warning: gave up replacing a worker: could not start the policy: RuntimeError: "
+            "injected: the policy cannot be loaded any more; going on with 1 workers") in p.stderr
+    rs = rows(out)
+    assert sorted(int(r["init_state"]) for r in rs) == [0, 1, 2, 3]
+    assert all(r["status"] == "ok" for r in rs)
+    assert [r["attempt"] for r in rs if r["init_state"] == "0"] == ["2"]
+
+    out = tmp_path / "one"
+    (tmp_path / "m1").mkdir()
+    p = run_bench(*base(out, "tests.faulty:CrashThenUnloadablePolicy", 2, "--policy-arg",
+                        f"marker_dir={tmp_path / 'm1'}"), timeout=300)
+    err = [ln for ln in p.stderr.splitlines() if ln.startswith("error:")]
+    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
+    assert len(err) == 1 and "every worker was lost and none could be replaced" in err[0], err
+    assert "2 episodes were not run" in err[0] and "rerun the same command" in err[0]
+    att = attempts(out)
+    assert len(att) == 1 and att[0]["error"].startswith("worker: process died (exit code -9)")
+    assert (out / "manifest.json").is_file() and not rows(out)
+
+
 def test_a_worker_dying_mid_message_costs_only_its_episode(tmp_path):
     """A worker that dies half-way through writing to the parent (killed mid-write) leaves a
     torn message. Its own pipe reads as closed: the episode is retried on a new worker and the
