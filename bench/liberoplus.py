@@ -175,7 +175,8 @@ def select(extra: dict, tasks=None) -> list[dict]:
 
 
 def stratified_sample(vs: list[dict], n: int, seed: int = 0) -> list[dict]:
-    """A seeded subset of about n variants keeping every suite x dimension cell (>= 1 each)."""
+    """A seeded subset of exactly min(n, all) variants keeping every suite x dimension cell
+    (>= 1 each), the rest shared out in proportion to the cells' sizes."""
     import random
 
     cells: dict[tuple, list[dict]] = {}
@@ -196,6 +197,12 @@ def stratified_sample(vs: list[dict], n: int, seed: int = 0) -> list[dict]:
         if quota[k] < len(cells[k]):
             quota[k] += 1
         i += 1
+    # The floor of one per cell can overshoot (many small cells beside a large one): take the
+    # excess back from the cells furthest above their proportional share, never below one.
+    while sum(quota.values()) > n:
+        k = max((k for k in keys if quota[k] > 1),
+                key=lambda k: (quota[k] - n * len(cells[k]) / total, k))
+        quota[k] -= 1
     rng = random.Random(seed)
     keep = set()
     for k in keys:

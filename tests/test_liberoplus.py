@@ -74,6 +74,16 @@ def test_sample_is_stratified_seeded_and_exact():
     assert len(cells) == 28 and min(cells.values()) >= 1
     with pytest.raises(BenchError, match="smaller than the 28"):
         lp.stratified_sample(vs, 10)
+    # every n from the number of cells up: exactly n (small cells beside a large one made the
+    # one-per-cell floor overshoot), never more than a cell holds
+    for n in (28, 29, 30, 40, 57, 100, 1000):
+        s = lp.stratified_sample(vs, n)
+        assert len(s) == n and len({(v["task_suite"], v["dimension"]) for v in s}) == 28
+    skewed = [{"task_suite": "s", "dimension": "big", "name": f"b{i}"} for i in range(97)] + [
+        {"task_suite": "s", "dimension": f"small{i}", "name": f"s{i}"} for i in range(3)]
+    for n in range(4, 101):
+        s = lp.stratified_sample(skewed, n)
+        assert len(s) == n and len({v["dimension"] for v in s}) == 4, n
 
 
 def test_filters(official):
