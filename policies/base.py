@@ -36,8 +36,13 @@ class Policy:
     image_size: ClassVar[int] = 256
     #: False lets the loop skip rendering at queries (e.g. noop); images are then absent
     needs_images: ClassVar[bool] = True
-    #: True when ``act_batch`` evaluates several observations in one call
+    #: True when ``act_batch`` evaluates several observations in one call (its per-episode
+    #: state is then keyed by ``obs["episode_key"]``: K episodes in lockstep share the instance)
     batched: ClassVar[bool] = False
+    #: True when one instance may serve several episodes at once, their ``reset`` and ``act``
+    #: calls interleaved, because all per-episode state is keyed by ``obs["episode_key"]``.
+    #: ``--ray-policy-actors`` shares an instance among env actors only then (or when batched).
+    shareable: ClassVar[bool] = False
 
     def __init__(self, **config: Any):
         self.config = dict(config)

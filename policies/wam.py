@@ -190,7 +190,9 @@ class NoiseSeeds:
     policy; without a key the latest reset's is used.
     """
 
-    MAX_STREAMS = 64
+    #: episodes whose streams are kept: more than ever run at once on one instance (a policy
+    #: actor shared by many env actors, each stepping K envs); a few MB at most
+    MAX_STREAMS = 4096
 
     def __init__(self, mode: str = "fixed_per_call", seed: int | None = None):
         self.mode, self.seed = mode, (None if seed is None else int(seed))
@@ -205,12 +207,19 @@ class NoiseSeeds:
         self._latest = (base, np.random.default_rng(np.random.SeedSequence(
             [base, episode.seed, episode.task_id, episode.init_state,
              zlib.crc32(episode.task_suite.encode()), zlib.crc32(episode.episode_key.encode())])))
+        self._streams.pop(episode.episode_key, None)  # a retry: newest, so evicted last
         self._streams[episode.episode_key] = self._latest
         while len(self._streams) > self.MAX_STREAMS:
             self._streams.pop(next(iter(self._streams)))
 
     def next(self, episode_key: str | None = None) -> int:
-        base, stream = self._streams.get(episode_key, self._latest)
+        if episode_key is None:  # a caller without episodes (bench serve): the latest reset's
+            base, stream = self._latest
+        elif episode_key in self._streams:
+            base, stream = self._streams[episode_key]
+        else:  # never another episode's stream: that would change its noise silently
+            raise RuntimeError(f"no noise stream for episode {episode_key}: reset() was not "
+                               f"called for it, or over {self.MAX_STREAMS} episodes ran at once")
         if self.mode == "fixed_per_call":
             return base
         return int(stream.integers(0, 2**31))
@@ -286,6 +295,9 @@ class WamPolicy(Policy):
 
     protocol = "fastwam"
     image_size = 256
+    #: per-episode state is the noise stream, keyed by episode (NoiseSeeds): one loaded model
+    #: may serve many env actors (--ray-policy-actors)
+    shareable = True
     #: True for the joint (video-rollout) path, which passes ``num_video_frames``
     joint: ClassVar[bool] = False
 

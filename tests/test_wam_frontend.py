@@ -194,6 +194,29 @@ def test_noise_seed_modes():
     assert [per.next("k") for _ in range(3)] == a
 
 
+def test_interleaved_episodes_keep_their_own_noise():
+    """A policy actor shared by env actors sees resets and calls of many episodes interleaved:
+    each episode's calls draw from its own stream, as if it ran alone, and a call for an episode
+    with no stream is an error, never another episode's noise."""
+    eps = [EpisodeInfo(f"k{i}", "libero_spatial", i, "x", 42, 0) for i in range(100)]
+    alone = {}
+    for ep in eps:
+        s = wam.NoiseSeeds("per_episode")
+        s.reset(ep)
+        alone[ep.episode_key] = [s.next(ep.episode_key) for _ in range(3)]
+    shared = wam.NoiseSeeds("per_episode")
+    for ep in eps:  # 100 episodes at once: more than the old 64-stream limit
+        shared.reset(ep)
+    got = {ep.episode_key: [] for ep in eps}
+    for _ in range(3):
+        for ep in reversed(eps):
+            got[ep.episode_key].append(shared.next(ep.episode_key))
+    assert got == alone
+    with pytest.raises(RuntimeError, match="no noise stream for episode nope"):
+        shared.next("nope")
+    assert wam.WamPolicy.shareable and not __import__("policies").policy_class("random").shareable
+
+
 # --- adapters without the simulator -------------------------------------------------------------
 def _obs(value=128, size=32):
     s = math.sqrt(0.5)
