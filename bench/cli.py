@@ -199,6 +199,15 @@ def cmd_run(a) -> int:
     if a.executor != "ray" and (a.ray_address or a.ray_policy_actors):
         raise BenchError("--ray-address and --ray-policy-actors need --executor ray; add it "
                          "(without it the run would start every worker on this machine)")
+    if a.ray_policy_actors < 0:
+        raise BenchError(f"--ray-policy-actors must be >= 0, got {a.ray_policy_actors}")
+    if a.ray_policy_actors and a.workers > a.ray_policy_actors and not (
+            getattr(pcls, "shareable", False) or getattr(pcls, "batched", False)):
+        raise BenchError(
+            f"--ray-policy-actors {a.ray_policy_actors} would share one {a.policy!r} among "
+            f"several of the {a.workers} env actors, but it does not key its per-episode state "
+            "by episode (it declares neither shareable nor batched), so interleaved episodes "
+            f"would mix; pass --ray-policy-actors {a.workers} (one each) or leave it out")
     suite = canonical_suite(a.suite)
     if a.episodes_per_task is not None and suite in ("libero_plus", "libero_plus_sweep"):
         raise BenchError(f"--episodes-per-task does not apply to {suite} (" + (

@@ -65,7 +65,9 @@ def _actor_classes(ray):
         def policy_identity(self):
             from bench.worker import policy_identity
 
-            return policy_identity(self.worker.policy)
+            p = self.worker.policy
+            # a shared policy: described by its actor, where it loaded its files
+            return p.identity() if isinstance(p, ActorPolicy) else policy_identity(p)
 
         def run_batch(self, items):
             from bench.spec import EpisodeSpec
@@ -82,6 +84,11 @@ def _actor_classes(ray):
 
         def call(self, method, *args):
             return getattr(self.policy, method)(*args)
+
+        def identity(self):
+            from bench.worker import policy_identity
+
+            return policy_identity(self.policy)
 
     return EnvActor, PolicyActor
 
@@ -114,6 +121,11 @@ class ActorPolicy:
     def metadata(self):
         return self._call("metadata")
 
+    def identity(self):
+        """bench.worker.policy_identity taken in the policy actor: the checkpoint it names is
+        fingerprinted on the node that loaded it (an env actor's node may not have the file)."""
+        return self._ray.get(self._actor.identity.remote())
+
     def close(self):
         pass
 
@@ -135,16 +147,14 @@ class RayExecutor(LocalExecutor):
                     raise BenchError(f"--ray-address {self.opts.ray_address}: Ray could not "
                                      f"connect: {first_line(e)}") from None
             else:
-                ray.init(num_cpus=max(1, self.opts.workers), include_dashboard=False,
-                         log_to_driver=False)
+                ray.init(num_cpus=max(1, self.opts.workers) + int(self.opts.ray_policy_actors or 0),
+                         include_dashboard=False, log_to_driver=False)
         self.ray = ray
         self.EnvActor, PolicyActor = _actor_classes(ray)
         self.policy_actors = []
         n_pol = int(self.opts.ray_policy_actors or 0)
-        gpus = ray.cluster_resources().get("GPU", 0)
-        for _ in range(n_pol):
-            self.policy_actors.append(PolicyActor.options(num_gpus=1 if gpus >= 1 else 0).remote(
-                self.cfg.policy, self.cfg.policy_config))
+        self.pol_of = {}  # env actor wid -> the index of the policy actor it calls
+        self.start_policy_actors(PolicyActor, n_pol)
         self.groups = collections.OrderedDict()
         for s in todo:
             self.groups.setdefault(s.scene, collections.deque()).append(s)
@@ -155,8 +165,8 @@ class RayExecutor(LocalExecutor):
         mine = fingerprint(gl=False)  # the driver renders nothing: "gl" comes from the actors
         remaining = len(todo)
         try:
-            for _ in range(max(1, min(self.opts.workers, len(todo)))):
-                self.admit(*self.start_actor(), mine)
+            for i in range(max(1, min(self.opts.workers, len(todo)))):
+                self.admit(*self.start_actor(i), mine)
             while remaining:
                 for wid in list(self.actors):
                     if wid not in {v[0] for v in self.inflight.values()}:
@@ -183,10 +193,42 @@ class RayExecutor(LocalExecutor):
             for a in self.policy_actors:
                 ray.kill(a)
 
-    def start_actor(self):
+    def start_policy_actors(self, PolicyActor, n: int) -> None:
+        """Start the shared policy actors (1 CPU, and 1 GPU where the cluster has GPUs, each)
+        and wait until every one has loaded its policy, before any env actor takes a CPU that
+        a policy actor would need: a policy that cannot load, or cannot be placed, stops the run
+        with one line instead of leaving env actors waiting on it."""
+        ray = self.ray
+        res = ray.cluster_resources()
+        gpus, cpus = res.get("GPU", 0), res.get("CPU", 0)
+        need = "1 CPU and 1 GPU" if gpus >= 1 else "1 CPU"
+        for _ in range(n):
+            self.policy_actors.append(PolicyActor.options(
+                num_cpus=1, num_gpus=1 if gpus >= 1 else 0).remote(
+                self.cfg.policy, self.cfg.policy_config))
+        try:
+            for i, actor in enumerate(self.policy_actors):
+                try:
+                    ray.get(actor.identity.remote(), timeout=START_TIMEOUT_S)
+                except ray.exceptions.GetTimeoutError:
+                    raise BenchError(
+                        f"Ray policy actor {i} did not start within {START_TIMEOUT_S} s (each "
+                        f"needs {need}; the cluster has {cpus:g} CPUs and {gpus:g} GPUs); lower "
+                        "--ray-policy-actors or add nodes") from None
+                except (ray.exceptions.RayActorError, ray.exceptions.RayTaskError) as e:
+                    raise BenchError(startup_error(str(e))) from None
+        except BaseException:
+            for actor in self.policy_actors:
+                ray.kill(actor)
+            raise
+
+    def start_actor(self, slot: int):
+        """Start env actor ``wid``; ``slot`` picks its policy actor (slot mod N). A replacement
+        takes its lost actor's slot, so env actors never pile onto one policy actor."""
         wid = self.next_wid
         self.next_wid += 1
-        pol = self.policy_actors[wid % len(self.policy_actors)] if self.policy_actors else None
+        self.pol_of[wid] = slot
+        pol = self.policy_actors[slot % len(self.policy_actors)] if self.policy_actors else None
         actor = self.EnvActor.options(num_cpus=1).remote(self.args, wid, pol)
         return wid, actor, actor.fingerprint.remote(), actor.policy_identity.remote(), time.time()
 
@@ -206,9 +248,11 @@ class RayExecutor(LocalExecutor):
             # not placed (no free CPU: --workers above the cluster's) or stuck loading
             self.ray.kill(actor)
             cpus = self.ray.cluster_resources().get("CPU", 0)
+            held = f"{len(self.actors)} workers" + (
+                f" and {len(self.policy_actors)} policy actors" if self.policy_actors else "")
             raise BenchError(f"Ray env worker {wid} did not start within {START_TIMEOUT_S} s "
-                             f"(the cluster has {cpus:g} CPUs, {len(self.actors)} workers already "
-                             "hold one each); lower --workers or add nodes") from None
+                             f"(the cluster has {cpus:g} CPUs, {held} already hold one each); "
+                             "lower --workers or add nodes") from None
         except (self.ray.exceptions.RayActorError, self.ray.exceptions.RayTaskError) as e:
             # its __init__ (or describing its policy) raised: say why, in a line
             self.ray.kill(actor)
@@ -266,7 +310,7 @@ class RayExecutor(LocalExecutor):
         self.last_loss = f"worker {wid}: {reason}"
         settled = sum(self.infra_error(spec, reason, wid, t0) for spec in batch)
         if any(self.groups.values()):
-            new = self.start_actor()
+            new = self.start_actor(self.pol_of[wid])
             self.pending[new[0]] = new[1:]
             print(f"warning: replacing Ray worker {wid} with {new[0]}: {reason}",
                   file=sys.stderr)

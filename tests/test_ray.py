@@ -8,6 +8,7 @@ import shutil
 import socket
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -38,7 +39,10 @@ def ray_cluster(tmp_path_factory):
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("RAY_AUTH_TOKEN_PATH", str(token))
         mp.setenv("RAY_USAGE_STATS_ENABLED", "0")
-        p = subprocess.run([ray_bin, "start", "--head", f"--port={port}", "--num-cpus=2",
+        # what the WAM stand-in models loaded in the cluster's actors do (they inherit the
+        # environment of `ray start`, not of the bench run)
+        mp.setenv("WAM_STANDIN_LOG", str(tmp / "standin_calls.jsonl"))
+        p = subprocess.run([ray_bin, "start", "--head", f"--port={port}", "--num-cpus=3",
                             "--include-dashboard=false", "--disable-usage-stats",
                             f"--temp-dir={tmp}", "--node-ip-address=127.0.0.1"],
                            capture_output=True, text=True, env=dict(os.environ), timeout=180)
@@ -99,6 +103,53 @@ def test_rows_from_another_gl_implementation_are_refused(tmp_path, ray_cluster):
         assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
         assert len(err) == 1 and "another environment" in err[0] and "NVIDIA" in err[0], err
         assert files() == before
+
+
+def test_a_shared_policy_actor_gives_the_rows_of_one_policy_per_worker(tmp_path, ray_cluster,
+                                                                      monkeypatch):
+    """--ray-policy-actors 1 --workers 2: two env actors interleave their episodes on one loaded
+    (stand-in) WAM. Every episode must see exactly the model calls it sees alone on the local
+    executor (same noise seeds, same proprio at every query), the model loads once, and the
+    policy is described (files fingerprinted) by the actor that loaded it."""
+    cluster_log = Path(os.environ["WAM_STANDIN_LOG"])
+    cluster_log.write_text("")
+    stats = tmp_path / "stats.json"
+    stats.write_text(json.dumps({
+        "state": {"default": {"global_min": [-1.0] * 8, "global_max": [1.5] * 8}},
+        "action": {"default": {"global_min": [-1.0] * 6 + [0.0], "global_max": [1.0] * 7}}}))
+    common = ["run", "--policy", "fastwam", "--suite", "libero_spatial", "--tasks", "0,1",
+              "--episodes-per-task", "2", "--max-steps", "24", "--wait-steps", "2",
+              "--image-size", "64", "--stats", str(stats), "--device", "cpu", "--policy-arg",
+              "model_factory=tests.standins.wam_standin:make", "--policy-arg",
+              "seed_mode=per_episode", "--quiet"]
+    local_log = tmp_path / "local_calls.jsonl"
+    monkeypatch.setenv("WAM_STANDIN_LOG", str(local_log))
+    run_bench(*common, "--out", str(tmp_path / "local"), check=True, timeout=600)
+    run_bench(*common, "--out", str(tmp_path / "ray"), "--executor", "ray", "--ray-address",
+              ray_cluster, "--workers", "2", "--ray-policy-actors", "1", check=True, timeout=600)
+    loc, ray = rows(tmp_path / "local"), rows(tmp_path / "ray")
+    outcome = lambda rs: {r["episode_key"]: (r["success"], r["steps"], r["status"])  # noqa: E731
+                          for r in rs}
+    assert len(ray) == 4 and outcome(ray) == outcome(loc)
+    assert {r["worker"] for r in ray} == {"0", "1"}  # both env actors ran episodes
+    events = lambda p: [json.loads(ln) for ln in p.read_text().splitlines()]  # noqa: E731
+    calls = lambda p: sorted((e["seed"], e["prompt"], tuple(e["proprio"]))  # noqa: E731
+                             for e in events(p) if e["event"] == "call")
+    assert len(calls(local_log)) >= 8 and calls(cluster_log) == calls(local_log)
+    assert len({c[0] for c in calls(local_log)}) == len(calls(local_log))  # per-episode noise
+    assert sum(e["event"] == "load" for e in events(cluster_log)) == 1
+    pol = lambda d: json.loads((tmp_path / d / "policy.json").read_text())  # noqa: E731
+    assert "stats_path" in pol("ray")["files"] and pol("ray") == pol("local")
+
+
+def test_a_policy_that_cannot_be_shared_is_refused_a_shared_actor(tmp_path):
+    p = run_bench("run", "--policy", "random", "--suite", "libero_goal", "--tasks", "2",
+                  "--episodes-per-task", "1", *FAST, "--out", str(tmp_path / "r"), "--executor",
+                  "ray", "--workers", "2", "--ray-policy-actors", "1", timeout=60)
+    err = [ln for ln in p.stderr.splitlines() if ln.startswith("error:")]
+    assert p.returncode == 2 and "Traceback" not in p.stderr and not (tmp_path / "r").exists()
+    assert len(err) == 1 and "would share one 'random'" in err[0], err
+    assert "pass --ray-policy-actors 2 (one each)" in err[0]
 
 
 def test_a_lost_worker_is_replaced_and_its_episode_retried(tmp_path, ray_cluster):
@@ -176,16 +227,25 @@ def test_a_client_without_the_clusters_token_is_one_line(tmp_path, ray_cluster, 
 
 def test_more_workers_than_the_cluster_can_place_is_one_line(tmp_path, ray_cluster,
                                                              monkeypatch):
-    """The cluster has 2 CPUs: a third env actor is never placed. The run must say so, not wait
+    """The cluster has 3 CPUs: a fourth env actor is never placed. The run must say so, not wait
     for it forever."""
     monkeypatch.setenv("BENCH_RAY_START_TIMEOUT_S", "15")
     out = tmp_path / "r"
     p = run_bench("run", "--policy", "random", "--suite", "libero_goal", "--tasks", "2",
-                  "--episodes-per-task", "3", *FAST, "--out", str(out), "--executor", "ray",
-                  "--ray-address", ray_cluster, "--workers", "3", timeout=300)
+                  "--episodes-per-task", "4", *FAST, "--out", str(out), "--executor", "ray",
+                  "--ray-address", ray_cluster, "--workers", "4", timeout=300)
     err = [ln for ln in p.stderr.splitlines() if ln.startswith("error:")]
     assert p.returncode == 2 and "Traceback" not in p.stderr and not out.exists(), p.stderr
-    assert len(err) == 1 and "did not start within 15 s" in err[0] and "2 CPUs" in err[0]
+    assert len(err) == 1 and "did not start within 15 s" in err[0] and "3 CPUs" in err[0]
+    # the same for shared policy actors (one CPU each here), before any env actor starts
+    p = run_bench("run", "--policy", "tests.standins.batch_policy:BatchStandIn", "--policy-arg",
+                  f"log={tmp_path / 'batches.jsonl'}", "--suite", "libero_goal", "--tasks", "2", "--episodes-per-task", "4", *FAST, "--out",
+                  str(out), "--executor", "ray", "--ray-address", ray_cluster, "--workers", "4",
+                  "--ray-policy-actors", "4", timeout=300)
+    err = [ln for ln in p.stderr.splitlines() if ln.startswith("error:")]
+    assert p.returncode == 2 and "Traceback" not in p.stderr and not out.exists(), p.stderr
+    assert err == ["error: Ray policy actor 3 did not start within 15 s (each needs 1 CPU; the "
+                   "cluster has 3 CPUs and 0 GPUs); lower --ray-policy-actors or add nodes"], err
 
 
 def test_an_address_where_nothing_answers_fails_fast(tmp_path):

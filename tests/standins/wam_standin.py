@@ -49,6 +49,7 @@ class _StandIn(torch.nn.Module):
         call = dict(event="call", policy=self.policy, model=type(self).__name__, seed=int(seed),
                     image_shape=list(input_image.shape), image_dtype=str(input_image.dtype),
                     proprio_dtype=str(proprio.dtype), prompt=prompt,
+                    proprio=[round(float(x), 6) for x in proprio[0]],
                     action_horizon=action_horizon, **extra)
         self.calls.append(call)
         _log(**call)
