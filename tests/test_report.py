@@ -338,3 +338,38 @@ def test_compare_means_are_per_benchmark_over_avgs_columns(tmp_path):
     assert "| LIBERO: mean over the 2 groups (unweighted, as Avg.) | 8 | 100.0 | 0.0 | +100.0" in md
     assert "| LIBERO-Plus: mean over the 2 groups (unweighted, as Avg.) | 8 | 100.0 | 0.0 |" in md
     assert "| LIBERO: libero_90 | 4 | 0.0 | 100.0 | -100.0 |" in md
+
+
+def test_the_environment_that_produced_the_rows_is_reported(tmp_path):
+    """One line per distinct fingerprint, naming its run dirs; a run without a manifest says
+    its environment is unknown. A pipe inside the GL string must not break the table."""
+    gl_cpu = "Mesa/X.org | llvmpipe (LLVM 15.0.6, 256 bits) | 4.5 Mesa 22.3.6"
+    gl_gpu = "NVIDIA Corporation | NVIDIA H100 80GB HBM3/PCIe/SSE2 | 4.6.0 NVIDIA 550.54"
+    for name, gl in (("cpu1", gl_cpu), ("cpu2", gl_cpu), ("gpu", gl_gpu)):
+        m = manifest(1)
+        m["fingerprint"].update(gl=gl, robosuite="1.4.0")
+        write(tmp_path, [row("p", "libero_goal", 42, 1, key=f"e-{name}")], name, m)
+    write(tmp_path, [row("q", "libero_goal", 42, 1, key="e-old")], "old")
+    md = report.render([tmp_path / n for n in ("cpu1", "gpu", "cpu2", "old")])
+    env = md.split("### Environment (what produced the rows)\n")[1].split("\n\n")[0].splitlines()
+    assert env[0] == ("| run dirs | mujoco | robosuite | MUJOCO_GL | "
+                      "GL (vendor, renderer, version) |")
+    assert all(line.count(" | ") == 4 for line in env[2:])  # escaped pipes: still 5 columns
+    cpu = [ln for ln in env if "llvmpipe" in ln]
+    assert len(cpu) == 1 and "cpu1" in cpu[0] and "cpu2" in cpu[0] and "gpu" not in cpu[0]
+    assert "| 3.3.2 | 1.4.0 | egl | Mesa/X.org \\| llvmpipe" in cpu[0]
+    assert [ln for ln in env if "H100" in ln][0].startswith(f"| {tmp_path / 'gpu'} |")
+    assert env[-1].endswith(" | no manifest: unknown | no manifest: unknown | "
+                            "no manifest: unknown | no manifest: unknown |") and "old" in env[-1]
+    # the two renderers also keep p's runs apart in the tables, labelled by the renderer
+    assert "| p (versions.gl=llvmpipe (LLVM 15.0.6, 256 bits)) | - | - | 100.0 |" in md
+    assert "| p (versions.gl=NVIDIA H100 80GB HBM3/PCIe/SSE2) | - | - | 100.0 |" in md
+    # one renderer, two Mesa builds: the whole string's tail, its pipes made slashes
+    m = manifest(1)
+    m["fingerprint"].update(gl=gl_cpu.replace("22.3.6", "23.2.1"), robosuite="1.4.0")
+    write(tmp_path, [row("p", "libero_goal", 42, 0, key="e-mesa23")], "mesa23", m)
+    md = report.render([tmp_path / "cpu1", tmp_path / "mesa23"])
+    table = md.split("### LIBERO success rate")[1].split("\n\n")[0].splitlines()[3:]
+    assert [ln.split(" | ")[0] for ln in table] == [
+        "| p (versions.gl=...M 15.0.6, 256 bits) / 4.5 Mesa 22.3.6)",
+        "| p (versions.gl=...M 15.0.6, 256 bits) / 4.5 Mesa 23.2.1)"]
