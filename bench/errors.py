@@ -27,3 +27,12 @@ class EpisodeError(Exception):
         super().__init__(f"{phase}: {message}")
         self.phase = phase
         self.message = message
+
+
+class PolicyActorLost(BaseException):
+    """The shared Ray policy actor an env actor calls is gone (its node died, it crashed).
+
+    Neither this episode's failure nor one the env actor can get past, so it is a BaseException:
+    no per-phase handler turns it into an error row that would burn the episode's retries. The
+    env actor reports it to the driver, which restarts the policy actor and the env actor.
+    """

@@ -292,17 +292,24 @@ class RunDir:
         first = key not in self._keys_checked
         self._keys_checked.add(key)
         mpath = self.path / MANIFEST
-        manifest = json.loads(mpath.read_text())
-        fp = manifest.setdefault("fingerprint", {})
-        if key in fp and fp[key] != value and not (first and not self.shard
-                                                    and not self._has_rows()):
-            raise SpecMismatch(
-                f"{who} runs in another environment than {self.path} was written in ({key}: run "
-                f"dir {fp[key]!r}, worker {value!r}); rows from different renderers must not mix: "
-                "give every node the same GL driver, or pass a new --out")
-        if fp.get(key, object()) != value:
-            fp[key] = value
-            atomic_write(mpath, json.dumps(manifest, indent=2, sort_keys=True, default=str))
+        # read, compare and write under one dir-wide lock: two shards starting at once on
+        # clusters with different GL drivers must not both record theirs
+        fd = os.open(self.path / ".manifest.lock", os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            manifest = json.loads(mpath.read_text())
+            fp = manifest.setdefault("fingerprint", {})
+            if key in fp and fp[key] != value and not (first and not self.shard
+                                                        and not self._has_rows()):
+                raise SpecMismatch(
+                    f"{who} runs in another environment than {self.path} was written in ({key}: "
+                    f"run dir {fp[key]!r}, worker {value!r}); rows from different renderers must "
+                    "not mix: give every node the same GL driver, or pass a new --out")
+            if fp.get(key, object()) != value:
+                fp[key] = value
+                atomic_write(mpath, json.dumps(manifest, indent=2, sort_keys=True, default=str))
+        finally:
+            os.close(fd)
 
     def check_policy(self, identity: dict) -> None:
         """Keep the first worker's policy identity in policy.json; refuse another one, so a
@@ -364,7 +371,8 @@ class RunDir:
         except OSError:
             return False
         for p in [aside / MANIFEST, aside / POLICY, *aside.glob("episodes*.csv"),
-                  *aside.glob("attempts*.csv"), *aside.glob(".lock*")]:
+                  *aside.glob("attempts*.csv"), *aside.glob(".lock*"),
+                  aside / ".manifest.lock"]:
             p.unlink(missing_ok=True)
         self.close()
         try:

@@ -119,6 +119,8 @@ def run(cfg: RunConfig, opts: ExecOptions) -> Summary:
     manifest["fingerprint"] = fingerprint(gl=opts.executor != "ray")
     done = rd.open(cfg.as_dict(), manifest)
     try:
+        if opts.executor != "ray":  # a run dir from before "gl" was recorded gets it now
+            rd.check_fingerprint_key("gl", manifest["fingerprint"].get("gl"), "this machine")
         if done and not set(done) & set(keys):
             raise BenchError(f"none of the {len(done)} episodes in {opts.out} belong to this plan "
                              "(written by another version of the harness?); pass a new --out")
@@ -152,6 +154,12 @@ def _protocol_table(cfg: RunConfig, specs: list[EpisodeSpec]) -> dict:
         by_suite.setdefault(s.task_suite, {"max_steps": s.max_steps, "wait_steps": s.wait_steps,
                                            "replan_steps": s.replan_steps})
     return {"per_suite": by_suite}
+
+
+#: how long a worker may take to load its policy before the run gives up on it
+#: (BENCH_START_TIMEOUT_S overrides it)
+_t = os.environ.get("BENCH_START_TIMEOUT_S", "600")
+START_TIMEOUT_S = int(_t) if _t.isdigit() and int(_t) > 0 else 600
 
 
 class LocalExecutor:
@@ -198,7 +206,8 @@ class LocalExecutor:
         p.start()
         writer.close()
         self.workers[wid] = {"proc": p, "inbox": inbox, "conn": reader, "specs": {},
-                             "since": None, "ready": False, "scene": None}
+                             "since": None, "ready": False, "scene": None,
+                             "spawned": time.monotonic()}
 
     def run(self, todo: list[EpisodeSpec]) -> None:
         groups: "collections.OrderedDict[str, collections.deque]" = collections.OrderedDict()
@@ -379,11 +388,28 @@ class LocalExecutor:
             alive = w["proc"].is_alive()
             hung = (w["specs"] and w["since"] is not None
                     and time.time() - w["since"] > self.opts.episode_timeout)
-            if alive and not hung:
+            stuck = not w["ready"] and time.monotonic() - w["spawned"] > START_TIMEOUT_S
+            if alive and not hung and not stuck:
                 continue
-            if hung:
+            if hung or stuck:
                 w["proc"].kill()
                 w["proc"].join(timeout=10)
+            if stuck and alive:  # loading its policy (a dead mount, a wedged GPU) for ever
+                del self.workers[wid]
+                if w["conn"] is not None:
+                    w["conn"].close()
+                    w["conn"] = None
+                if wid < self.n_initial:
+                    raise BenchError(f"worker {wid} did not start within {START_TIMEOUT_S} s "
+                                     "(still loading its policy); check what the policy loads, "
+                                     "or raise BENCH_START_TIMEOUT_S for a slow load")
+                self.last_loss = f"replacement worker {wid}: did not start within " \
+                                 f"{START_TIMEOUT_S} s"
+                print(f"warning: gave up replacing a worker: it did not start within "
+                      f"{START_TIMEOUT_S} s; going on with {len(self.workers)} workers",
+                      file=sys.stderr)
+                continue
+            if hung:
                 reason = f"timeout: episode exceeded {self.opts.episode_timeout:g} s (watchdog)"
             else:
                 reason = f"worker: process died (exit code {w['proc'].exitcode})"

@@ -80,6 +80,16 @@ class CrashThenUnloadablePolicy(CrashOncePolicy):
         super().__init__(marker_dir, bad_init, **config)
 
 
+class SlowToLoadPolicy(RandomPolicy):
+    """Takes an hour to load (a checkpoint on a mount that stopped answering)."""
+
+    name = "slow_to_load"
+
+    def __init__(self, **config):
+        time.sleep(3600)
+        super().__init__(**config)
+
+
 class HangOncePolicy(_OncePer):
     name = "hang_once"
 

@@ -40,6 +40,24 @@ def test_run_writes_rows_and_manifest_then_resumes_and_reports(tmp_path):
     # Same command again: nothing to do, nothing appended.
     p = run_bench(*args, check=True)
     assert "4 already finished" in p.stderr and len(rows(out)) == 4
+    # The GL implementation that drew the frames, read from a real context, is in the manifest;
+    # a run dir written before it was recorded gets it on resume, and then keeps it.
+    gl = m["fingerprint"]["gl"]
+    assert gl and gl.count(" | ") == 2, gl
+    del m["fingerprint"]["gl"]
+    (out / "manifest.json").write_text(json.dumps(m))
+    run_bench(*args, check=True)
+    assert json.loads((out / "manifest.json").read_text())["fingerprint"]["gl"] == gl
+    m["fingerprint"]["gl"] = "NVIDIA Corporation | NVIDIA H100 80GB HBM3/PCIe/SSE2 | 4.6.0"
+    (out / "manifest.json").write_text(json.dumps(m))
+    before = {f.name: f.read_bytes() for f in out.iterdir() if not f.name.startswith(".")}
+    p = run_bench(*args)
+    err = [ln for ln in p.stderr.splitlines() if ln.startswith("error:")]
+    assert p.returncode == 2 and len(err) == 1 and "another environment" in err[0], p.stderr
+    assert "gl" in err[0] and "NVIDIA" in err[0]
+    assert {f.name: f.read_bytes() for f in out.iterdir() if not f.name.startswith(".")} == before
+    m["fingerprint"]["gl"] = gl
+    (out / "manifest.json").write_text(json.dumps(m))
     # The report counts what was written.
     rep = run_bench("report", str(tmp_path), "--detail", check=True).stdout
     assert "| random |" in rep and "/ 4 |" in rep

@@ -6,6 +6,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -102,6 +103,18 @@ def test_a_replacement_that_cannot_start_leaves_the_sweep_to_the_others(tmp_path
     att = attempts(out)
     assert len(att) == 1 and att[0]["error"].startswith("worker: process died (exit code -9)")
     assert (out / "manifest.json").is_file() and not rows(out)
+
+
+def test_a_worker_that_never_finishes_loading_is_one_line(tmp_path, monkeypatch):
+    monkeypatch.setenv("BENCH_START_TIMEOUT_S", "5")
+    out = tmp_path / "r"
+    t0 = time.monotonic()
+    p = run_bench(*base(out, "tests.faulty:SlowToLoadPolicy", 1), timeout=120)
+    err = [ln for ln in p.stderr.splitlines() if ln.startswith("error:")]
+    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
+    assert err == ["error: worker 0 did not start within 5 s (still loading its policy); check "
+                   "what the policy loads, or raise BENCH_START_TIMEOUT_S for a slow load"], err
+    assert time.monotonic() - t0 < 60 and not out.exists()
 
 
 def test_a_worker_dying_mid_message_costs_only_its_episode(tmp_path):

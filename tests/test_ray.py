@@ -70,8 +70,8 @@ def test_ray_executor_matches_local_and_resumes(tmp_path, ray_cluster):
     # Both manifests name the GL implementation that drew the rows: the parent's for the local
     # executor, the first actor's for Ray (its driver renders nothing).
     man = lambda d: json.loads((tmp_path / d / "manifest.json").read_text())  # noqa: E731
-    assert man("ray")["fingerprint"]["gl"] == man("local")["fingerprint"]["gl"]
-    assert "llvmpipe" in man("ray")["fingerprint"]["gl"] or os.environ.get("MUJOCO_GL") != "egl"
+    gl = man("ray")["fingerprint"]["gl"]
+    assert gl and gl.count(" | ") == 2 and gl == man("local")["fingerprint"]["gl"], gl
     # The same report from either executor.
     a = run_bench("report", str(tmp_path / "local"), check=True).stdout
     b = run_bench("report", str(tmp_path / "ray"), check=True).stdout
@@ -166,6 +166,25 @@ def test_a_lost_worker_is_replaced_and_its_episode_retried(tmp_path, ray_cluster
     assert [r["attempt"] for r in rs if r["init_state"] == "0"] == ["2"]
     att = list(csv.DictReader(open(out / "attempts.csv")))
     assert len(att) == 1 and att[0]["error"].startswith("worker: Ray actor died")
+
+
+def test_a_lost_policy_actor_is_restarted_and_its_episode_retried(tmp_path, ray_cluster):
+    """The shared policy actor dies mid-episode (its node lost, a crash): a new one is started,
+    the env actor that held the dead handle is replaced, and only that episode is retried. It
+    must not turn the rest of the sweep into error rows."""
+    out = tmp_path / "r"
+    p = run_bench("run", "--policy", "tests.faulty:CrashOncePolicy", "--policy-arg",
+                  f"marker_dir={tmp_path}", "--suite", "libero_goal", "--tasks", "2",
+                  "--episodes-per-task", "3", *FAST, "--out", str(out), "--executor", "ray",
+                  "--ray-address", ray_cluster, "--ray-policy-actors", "1", timeout=600)
+    assert p.returncode == 0, p.stderr
+    assert "warning: Ray policy actor 0 died" in p.stderr and "starting a new one" in p.stderr
+    rs = rows(out)
+    assert sorted(int(r["init_state"]) for r in rs) == [0, 1, 2]
+    assert all(r["status"] == "ok" for r in rs)
+    assert [r["attempt"] for r in rs if r["init_state"] == "0"] == ["2"]
+    att = list(csv.DictReader(open(out / "attempts.csv")))
+    assert len(att) == 1 and att[0]["error"].startswith("worker: Ray policy actor died")
 
 
 def test_a_replacement_that_cannot_start_leaves_the_sweep_to_the_others(tmp_path, ray_cluster):
