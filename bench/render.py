@@ -61,10 +61,18 @@ def gl_info() -> str | None:
 
 
 def _read_gl_info() -> str | None:
+    import logging
+
+    # robosuite's import warns of its missing private macro file; in `bench run`'s own process
+    # (which renders nothing else) that would be noise in front of a one-line error
+    log = logging.getLogger("robosuite_logs")
+    level = log.level
+    log.setLevel(logging.ERROR)
     try:
         from OpenGL import GL
         from robosuite.utils.binding_utils import GLContext
 
+        log.setLevel(level)
         ctx = GLContext(max_width=8, max_height=8, device_id=-1)
         try:
             ctx.make_current()
@@ -73,5 +81,7 @@ def _read_gl_info() -> str | None:
             ctx.free()
     except Exception:  # noqa: BLE001 - any failure means "cannot tell", never a crash here
         return None
+    finally:
+        log.setLevel(level)
     return " | ".join(p.decode(errors="replace") if isinstance(p, bytes) else str(p)
                       for p in parts)
