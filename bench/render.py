@@ -36,13 +36,26 @@ def setup_gl() -> str:
     chosen = os.environ.get("MUJOCO_GL")
     if chosen:
         os.environ.setdefault("PYOPENGL_PLATFORM", chosen if chosen != "glfw" else "")
+        _egl_device(chosen)
         return chosen
     for backend in _BACKENDS:
         if _probe(backend):
             os.environ["MUJOCO_GL"] = backend
             os.environ["PYOPENGL_PLATFORM"] = backend
+            _egl_device(backend)
             return backend
     raise DependencyNotInstalled(HINT)
+
+
+def _egl_device(backend: str) -> None:
+    """robosuite picks its EGL device from CUDA_VISIBLE_DEVICES and fails on an empty one
+    (``int('')``): the value Ray gives every actor that holds no GPU on a GPU node, and a
+    common way to hide GPUs from torch. Rendering then does not depend on CUDA: name EGL
+    device 0 (the first GPU, or Mesa's software device) instead, which leaves torch's view of
+    the GPUs as it was. An explicit MUJOCO_EGL_DEVICE_ID wins."""
+    if backend == "egl" and os.environ.get("CUDA_VISIBLE_DEVICES") == "" \
+            and not os.environ.get("MUJOCO_EGL_DEVICE_ID"):
+        os.environ["MUJOCO_EGL_DEVICE_ID"] = "0"
 
 
 _GL_INFO: list = []

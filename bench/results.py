@@ -286,9 +286,12 @@ class RunDir:
                                                       default=str))
 
     def check_fingerprint_key(self, key: str, value, who: str) -> None:
-        """A fingerprint entry known only once a worker runs (the GL implementation of Ray
-        actors): the first value is recorded in the manifest, another one is refused. A dir with
-        no rows yet takes the new value at this process's first check, like check_policy."""
+        """A fingerprint entry known only once a worker runs (the GL implementation it renders
+        with): the first value is recorded in the manifest (also into one written before the
+        key existed), another one is refused. A dir with no rows yet takes the new value at this
+        process's first check, like check_policy."""
+        if value is None:  # the worker could not tell (no GL context): nothing to compare
+            return
         first = key not in self._keys_checked
         self._keys_checked.add(key)
         mpath = self.path / MANIFEST

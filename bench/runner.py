@@ -115,12 +115,12 @@ def run(cfg: RunConfig, opts: ExecOptions) -> Summary:
 
     setup_gl()  # the renderer is part of the environment fingerprint
     manifest["renderer"] = os.environ.get("MUJOCO_GL")
-    # on Ray the actors render, not this process: their GL implementation is recorded by the first
-    manifest["fingerprint"] = fingerprint(gl=opts.executor != "ray")
+    # The workers render, not this process: the first worker's GL implementation is recorded
+    # (RunDir.check_fingerprint_key) and every later one must match it. Reading it here would
+    # cost every `bench run` a robosuite import and a GL context (~1.5 s).
+    manifest["fingerprint"] = fingerprint(gl=False)
     done = rd.open(cfg.as_dict(), manifest)
     try:
-        if opts.executor != "ray":  # a run dir from before "gl" was recorded gets it now
-            rd.check_fingerprint_key("gl", manifest["fingerprint"].get("gl"), "this machine")
         if done and not set(done) & set(keys):
             raise BenchError(f"none of the {len(done)} episodes in {opts.out} belong to this plan "
                              "(written by another version of the harness?); pass a new --out")
@@ -304,7 +304,9 @@ class LocalExecutor:
             return 0
         if kind == "ready":
             try:
-                self.rd.check_policy(payload["policy"])  # the same policy as the rows here
+                # the same renderer and policy as the rows here
+                self.rd.check_fingerprint_key("gl", payload.get("gl"), f"worker {wid}")
+                self.rd.check_policy(payload["policy"])
             except BenchError as e:
                 if wid < self.n_initial:
                     raise

@@ -322,7 +322,9 @@ def worker_main(wid: int, args: dict, inbox, outbox) -> None:
     except Exception as e:
         outbox.send(("fatal", wid, f"could not describe the policy: {type(e).__name__}: {e}"))
         return
-    outbox.send(("ready", wid, {"pid": os.getpid(), "policy": ident}))
+    from bench.render import gl_info
+
+    outbox.send(("ready", wid, {"pid": os.getpid(), "policy": ident, "gl": gl_info()}))
     while True:
         msg = inbox.get()
         if msg is None:

@@ -40,24 +40,28 @@ def test_run_writes_rows_and_manifest_then_resumes_and_reports(tmp_path):
     # Same command again: nothing to do, nothing appended.
     p = run_bench(*args, check=True)
     assert "4 already finished" in p.stderr and len(rows(out)) == 4
-    # The GL implementation that drew the frames, read from a real context, is in the manifest;
-    # a run dir written before it was recorded gets it on resume, and then keeps it.
+    # The GL implementation that drew the frames, read from a real context by the first worker,
+    # is in the manifest. As if the run had been stopped before its last episode:
+    m = json.loads((out / "manifest.json").read_text())
     gl = m["fingerprint"]["gl"]
     assert gl and gl.count(" | ") == 2, gl
-    del m["fingerprint"]["gl"]
-    (out / "manifest.json").write_text(json.dumps(m))
-    run_bench(*args, check=True)
-    assert json.loads((out / "manifest.json").read_text())["fingerprint"]["gl"] == gl
+    csv_lines = (out / "episodes.csv").read_text().splitlines(keepends=True)
+    (out / "episodes.csv").write_text("".join(csv_lines[:-1]))
+    # a resume on another GL implementation is refused, one line, every file as it was
     m["fingerprint"]["gl"] = "NVIDIA Corporation | NVIDIA H100 80GB HBM3/PCIe/SSE2 | 4.6.0"
     (out / "manifest.json").write_text(json.dumps(m))
     before = {f.name: f.read_bytes() for f in out.iterdir() if not f.name.startswith(".")}
     p = run_bench(*args)
     err = [ln for ln in p.stderr.splitlines() if ln.startswith("error:")]
     assert p.returncode == 2 and len(err) == 1 and "another environment" in err[0], p.stderr
-    assert "gl" in err[0] and "NVIDIA" in err[0]
+    assert "gl" in err[0] and "NVIDIA" in err[0] and "Traceback" not in p.stderr
     assert {f.name: f.read_bytes() for f in out.iterdir() if not f.name.startswith(".")} == before
-    m["fingerprint"]["gl"] = gl
+    # a run dir written before the key existed gets it from the worker that resumes it
+    del m["fingerprint"]["gl"]
     (out / "manifest.json").write_text(json.dumps(m))
+    p = run_bench(*args, check=True)
+    assert "3 already finished" in p.stderr and len(rows(out)) == 4
+    assert json.loads((out / "manifest.json").read_text())["fingerprint"]["gl"] == gl
     # The report counts what was written.
     rep = run_bench("report", str(tmp_path), "--detail", check=True).stdout
     assert "| random |" in rep and "/ 4 |" in rep
@@ -240,3 +244,17 @@ def test_the_same_command_without_out_resumes_the_same_dir(tmp_path):
                            text=True, timeout=300)
     assert other.returncode == 0, other.stderr
     assert len(list((tmp_path / "results").iterdir())) == 2
+
+
+def test_an_empty_cuda_visible_devices_still_renders(tmp_path, monkeypatch):
+    """CUDA_VISIBLE_DEVICES="" is what Ray gives every actor without a GPU on a GPU node (and a
+    common way to hide GPUs from torch). robosuite's EGL device choice fails on it
+    (int('')), which made every episode an env_build error."""
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "")
+    monkeypatch.delenv("MUJOCO_EGL_DEVICE_ID", raising=False)
+    out = tmp_path / "r"
+    run_bench("run", "--policy", "random", "--suite", "libero_goal", "--tasks", "2",
+              "--episodes-per-task", "1", "--out", str(out), *FAST, check=True)
+    rs = rows(out)
+    assert [(r["status"], r["error"], r["steps"]) for r in rs] == [("ok", "", "6")]
+    assert json.loads((out / "manifest.json").read_text())["fingerprint"]["gl"]

@@ -248,14 +248,14 @@ def test_more_workers_than_the_cluster_can_place_is_one_line(tmp_path, ray_clust
                                                              monkeypatch):
     """The cluster has 3 CPUs: a fourth env actor is never placed. The run must say so, not wait
     for it forever."""
-    monkeypatch.setenv("BENCH_RAY_START_TIMEOUT_S", "15")
+    monkeypatch.setenv("BENCH_RAY_START_TIMEOUT_S", "8")
     out = tmp_path / "r"
     p = run_bench("run", "--policy", "random", "--suite", "libero_goal", "--tasks", "2",
                   "--episodes-per-task", "4", *FAST, "--out", str(out), "--executor", "ray",
                   "--ray-address", ray_cluster, "--workers", "4", timeout=300)
     err = [ln for ln in p.stderr.splitlines() if ln.startswith("error:")]
     assert p.returncode == 2 and "Traceback" not in p.stderr and not out.exists(), p.stderr
-    assert len(err) == 1 and "did not start within 15 s" in err[0] and "3 CPUs" in err[0]
+    assert len(err) == 1 and "did not start within 8 s" in err[0] and "3 CPUs" in err[0]
     # the same for shared policy actors (one CPU each here), before any env actor starts
     p = run_bench("run", "--policy", "tests.standins.batch_policy:BatchStandIn", "--policy-arg",
                   f"log={tmp_path / 'batches.jsonl'}", "--suite", "libero_goal", "--tasks", "2", "--episodes-per-task", "4", *FAST, "--out",
@@ -263,7 +263,7 @@ def test_more_workers_than_the_cluster_can_place_is_one_line(tmp_path, ray_clust
                   "--ray-policy-actors", "4", timeout=300)
     err = [ln for ln in p.stderr.splitlines() if ln.startswith("error:")]
     assert p.returncode == 2 and "Traceback" not in p.stderr and not out.exists(), p.stderr
-    assert err == ["error: Ray policy actor 3 did not start within 15 s (each needs 1 CPU; the "
+    assert err == ["error: Ray policy actor 3 did not start within 8 s (each needs 1 CPU; the "
                    "cluster has 3 CPUs and 0 GPUs); lower --ray-policy-actors or add nodes"], err
 
 
