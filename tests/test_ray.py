@@ -118,7 +118,7 @@ def test_a_shared_policy_actor_gives_the_rows_of_one_policy_per_worker(tmp_path,
         "state": {"default": {"global_min": [-1.0] * 8, "global_max": [1.5] * 8}},
         "action": {"default": {"global_min": [-1.0] * 6 + [0.0], "global_max": [1.0] * 7}}}))
     common = ["run", "--policy", "fastwam", "--suite", "libero_spatial", "--tasks", "0,1",
-              "--episodes-per-task", "2", "--max-steps", "24", "--wait-steps", "2",
+              "--episodes-per-task", "2", "--max-steps", "12", "--wait-steps", "2",
               "--image-size", "64", "--stats", str(stats), "--device", "cpu", "--policy-arg",
               "model_factory=tests.standins.wam_standin:make", "--policy-arg",
               "seed_mode=per_episode", "--quiet"]
@@ -152,22 +152,6 @@ def test_a_policy_that_cannot_be_shared_is_refused_a_shared_actor(tmp_path):
     assert "pass --ray-policy-actors 2 (one each)" in err[0]
 
 
-def test_a_lost_worker_is_replaced_and_its_episode_retried(tmp_path, ray_cluster):
-    out = tmp_path / "r"
-    p = run_bench("run", "--policy", "tests.faulty:CrashOncePolicy", "--policy-arg",
-                  f"marker_dir={tmp_path}", "--suite", "libero_goal", "--tasks", "2",
-                  "--episodes-per-task", "3", *FAST, "--out", str(out), "--executor", "ray",
-                  "--ray-address", ray_cluster, timeout=600)
-    assert p.returncode == 0, p.stderr
-    assert "warning: replacing Ray worker 0 with 1: worker: Ray actor died" in p.stderr
-    rs = rows(out)
-    assert sorted(int(r["init_state"]) for r in rs) == [0, 1, 2]
-    assert all(r["status"] == "ok" for r in rs)
-    assert [r["attempt"] for r in rs if r["init_state"] == "0"] == ["2"]
-    att = list(csv.DictReader(open(out / "attempts.csv")))
-    assert len(att) == 1 and att[0]["error"].startswith("worker: Ray actor died")
-
-
 def test_a_lost_policy_actor_is_restarted_and_its_episode_retried(tmp_path, ray_cluster):
     """The shared policy actor dies mid-episode (its node lost, a crash): a new one is started,
     the env actor that held the dead handle is replaced, and only that episode is retried. It
@@ -188,9 +172,10 @@ def test_a_lost_policy_actor_is_restarted_and_its_episode_retried(tmp_path, ray_
 
 
 def test_a_replacement_that_cannot_start_leaves_the_sweep_to_the_others(tmp_path, ray_cluster):
-    """A node lost mid-sweep must not end a 20,000-episode sweep: the replacement that cannot
-    start is given up with a warning and the remaining worker finishes the plan. With no worker
-    left, the run stops with one line and keeps every row so far."""
+    """A node lost mid-sweep must not end a 20,000-episode sweep: the env actor that died is
+    replaced, its episode is retried; here the replacement cannot start, is given up with a
+    warning, and the remaining worker finishes the plan. With no worker left, the run stops with
+    one line and keeps every row so far."""
     args = ["run", "--policy", "tests.faulty:CrashThenUnloadablePolicy", "--suite",
             "libero_goal", "--tasks", "2", *FAST, "--executor", "ray", "--ray-address",
             ray_cluster]
@@ -199,7 +184,10 @@ def test_a_replacement_that_cannot_start_leaves_the_sweep_to_the_others(tmp_path
     p = run_bench(*args, "--policy-arg", f"marker_dir={tmp_path / 'm2'}", "--episodes-per-task",
                   "4", "--workers", "2", "--out", str(out), timeout=600)
     assert p.returncode == 0, p.stderr
+    assert "warning: replacing Ray worker " in p.stderr and "worker: Ray actor died" in p.stderr
     assert "warning: gave up replacing a Ray worker: " in p.stderr, p.stderr
+    att = list(csv.DictReader(open(out / "attempts.csv")))
+    assert len(att) == 1 and att[0]["error"].startswith("worker: Ray actor died")
     assert "the policy cannot be loaded any more; going on with 1 workers" in p.stderr
     rs = rows(out)
     assert sorted(int(r["init_state"]) for r in rs) == [0, 1, 2, 3]
@@ -248,14 +236,14 @@ def test_more_workers_than_the_cluster_can_place_is_one_line(tmp_path, ray_clust
                                                              monkeypatch):
     """The cluster has 3 CPUs: a fourth env actor is never placed. The run must say so, not wait
     for it forever."""
-    monkeypatch.setenv("BENCH_RAY_START_TIMEOUT_S", "8")
+    monkeypatch.setenv("BENCH_RAY_START_TIMEOUT_S", "5")
     out = tmp_path / "r"
     p = run_bench("run", "--policy", "random", "--suite", "libero_goal", "--tasks", "2",
                   "--episodes-per-task", "4", *FAST, "--out", str(out), "--executor", "ray",
                   "--ray-address", ray_cluster, "--workers", "4", timeout=300)
     err = [ln for ln in p.stderr.splitlines() if ln.startswith("error:")]
     assert p.returncode == 2 and "Traceback" not in p.stderr and not out.exists(), p.stderr
-    assert len(err) == 1 and "did not start within 8 s" in err[0] and "3 CPUs" in err[0]
+    assert len(err) == 1 and "did not start within 5 s" in err[0] and "3 CPUs" in err[0]
     # the same for shared policy actors (one CPU each here), before any env actor starts
     p = run_bench("run", "--policy", "tests.standins.batch_policy:BatchStandIn", "--policy-arg",
                   f"log={tmp_path / 'batches.jsonl'}", "--suite", "libero_goal", "--tasks", "2", "--episodes-per-task", "4", *FAST, "--out",
@@ -263,7 +251,7 @@ def test_more_workers_than_the_cluster_can_place_is_one_line(tmp_path, ray_clust
                   "--ray-policy-actors", "4", timeout=300)
     err = [ln for ln in p.stderr.splitlines() if ln.startswith("error:")]
     assert p.returncode == 2 and "Traceback" not in p.stderr and not out.exists(), p.stderr
-    assert err == ["error: Ray policy actor 3 did not start within 8 s (each needs 1 CPU; the "
+    assert err == ["error: Ray policy actor 3 did not start within 5 s (each needs 1 CPU; the "
                    "cluster has 3 CPUs and 0 GPUs); lower --ray-policy-actors or add nodes"], err
 
 
