@@ -41,3 +41,12 @@ def wait_for_rows(run_dir, n: int, timeout: float = 240) -> None:
             return
         time.sleep(0.2)
     raise AssertionError(f"{p} did not reach {n} rows in {timeout} s")
+
+
+def assert_all_ok_with_init0_retried(run_dir, n: int) -> None:
+    """Every one of init states 0..n-1 has an ok row, and init state 0 (the one a fault hit)
+    succeeded on its second attempt: a fault cost exactly its own episode, once."""
+    rs = rows(run_dir)
+    assert sorted(int(r["init_state"]) for r in rs) == list(range(n))
+    assert all(r["status"] == "ok" for r in rs)
+    assert [r["attempt"] for r in rs if r["init_state"] == "0"] == ["2"]

@@ -11,7 +11,8 @@ import time
 import numpy as np
 import pytest
 
-from tests.helpers import FAST, ROOT, bench_cmd, rows, run_bench, wait_for_rows
+from tests.helpers import (FAST, ROOT, assert_all_ok_with_init0_retried, bench_cmd, rows,
+                           run_bench, wait_for_rows)
 
 pytestmark = pytest.mark.sim
 
@@ -87,10 +88,7 @@ def test_a_replacement_that_cannot_start_leaves_the_sweep_to_the_others(tmp_path
     assert p.returncode == 0, p.stderr
     assert ("warning: gave up replacing a worker: could not start the policy: RuntimeError: "
             "injected: the policy cannot be loaded any more; going on with 1 workers") in p.stderr
-    rs = rows(out)
-    assert sorted(int(r["init_state"]) for r in rs) == [0, 1, 2, 3]
-    assert all(r["status"] == "ok" for r in rs)
-    assert [r["attempt"] for r in rs if r["init_state"] == "0"] == ["2"]
+    assert_all_ok_with_init0_retried(out, 4)
 
     out = tmp_path / "one"
     (tmp_path / "m1").mkdir()

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from bench.errors import BenchError
-from tests.helpers import FAST, rows, run_bench
+from tests.helpers import FAST, assert_all_ok_with_init0_retried, rows, run_bench
 
 pytestmark = pytest.mark.sim
 
@@ -189,10 +189,7 @@ def test_a_replacement_that_cannot_start_leaves_the_sweep_to_the_others(tmp_path
     att = list(csv.DictReader(open(out / "attempts.csv")))
     assert len(att) == 1 and att[0]["error"].startswith("worker: Ray actor died")
     assert "the policy cannot be loaded any more; going on with 1 workers" in p.stderr
-    rs = rows(out)
-    assert sorted(int(r["init_state"]) for r in rs) == [0, 1, 2, 3]
-    assert all(r["status"] == "ok" for r in rs)
-    assert [r["attempt"] for r in rs if r["init_state"] == "0"] == ["2"]
+    assert_all_ok_with_init0_retried(out, 4)
 
     out = tmp_path / "one"
     (tmp_path / "m1").mkdir()
