@@ -6,7 +6,7 @@ import collections
 
 from bench import stats
 from bench.errors import BenchError
-from bench.report import LIBERO_COLS, PLUS_COLS, _perturbed_column, label_of
+from bench.report import LIBERO_COLS, PARTIAL, PLUS_COLS, _perturbed_column, label_of
 
 #: the groups whose unweighted mean is a report's Avg.: LIBERO's four suites (LIBERO-90 is shown
 #: after Avg., not in it) and LIBERO-Plus's seven dimensions
@@ -38,44 +38,66 @@ def resolve(rows: list[dict], name: str) -> str:
                      f"{', '.join(labels)}")
 
 
-def pairs(rows: list[dict], a: str, b: str) -> dict[tuple[str, str], list[tuple[int, int]]]:
+def paired(rows: list[dict], a: str, b: str):
+    """The pairs per group, and per group the scenes left out (a row on one side only, or an
+    error row on either) and whether the group is provisional (a run behind it has not
+    finished, or an error row may still be retried into a result)."""
     a, b = resolve(rows, a), resolve(rows, b)
     by = {a: {}, b: {}}
+    seen: dict[str, dict] = {a: {}, b: {}}
     for r in rows:
-        if label_of(r) in by and r["status"] == "ok":
-            by[label_of(r)][r["scene_key"]] = r
+        if label_of(r) in by:
+            seen[label_of(r)][r["scene_key"]] = r
+            if r["status"] == "ok":
+                by[label_of(r)][r["scene_key"]] = r
     for p in (a, b):
         if not by[p]:
             raise BenchError(f"--compare: no ok rows for policy {p!r}")
     out: dict[str, list] = collections.defaultdict(list)
-    for key in sorted(set(by[a]) & set(by[b])):
-        ra, rb = by[a][key], by[b][key]
-        out[group_of(ra)].append((int(ra["success"]), int(rb["success"])))
+    excluded: collections.Counter = collections.Counter()
+    provisional: set = set()
+    for key in sorted(set(seen[a]) | set(seen[b])):
+        ra, rb = by[a].get(key), by[b].get(key)
+        g = group_of(seen[a].get(key) or seen[b][key])
+        if ra is None or rb is None:
+            excluded[g] += 1
+            if any(r is not None and r["status"] != "ok" for r in (seen[a].get(key),
+                                                                 seen[b].get(key))):
+                provisional.add(g)
+            continue
+        out[g].append((int(ra["success"]), int(rb["success"])))
+        if any(r.get("_run") is None or r["_run"].complete is not True for r in (ra, rb)):
+            provisional.add(g)
     if not out:
         raise BenchError(f"--compare: {a} and {b} share no episodes (same suite, seeds and "
                          "variants are needed)")
-    return out
+    return out, excluded, provisional
 
 
 def compare_md(rows: list[dict], a: str, b: str) -> str:
-    ps = pairs(rows, a, b)
+    ps, excluded, provisional = paired(rows, a, b)
     a, b = resolve(rows, a), resolve(rows, b)
     lines = [f"### Paired comparison: {a} - {b} (same scenes, same seeds)",
-             f"| group | pairs | {a} (%) | {b} (%) | diff (pp) | 95% CI (paired bootstrap) | "
-             f"McNemar p | {a} wins | {b} wins |", "|---|---|---|---|---|---|---|---|---|"]
+             f"| group | pairs | left out | {a} (%) | {b} (%) | diff (pp) | 95% CI (paired "
+             f"bootstrap) | McNemar p | {a} wins | {b} wins |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     allp = []
     for g in sorted(ps) + ["all (pooled)"]:
         pr = allp if g == "all (pooled)" else ps[g]
-        if g != "all (pooled)":
+        if g == "all (pooled)":
+            out = sum(excluded.values())
+            mark = PARTIAL if provisional else ""
+        else:
             allp.extend(pr)
+            out, mark = excluded[g], PARTIAL if g in provisional else ""
             g = g[1] if len({t for t, _ in ps}) == 1 else f"{g[0]}: {g[1]}"
         xa, xb = [x for x, _ in pr], [y for _, y in pr]
         d, lo, hi = stats.paired_bootstrap(xa, xb)
         wa = sum(1 for x, y in pr if x > y)
         wb = sum(1 for x, y in pr if y > x)
-        lines.append(f"| {g} | {len(pr)} | {100 * stats.mean(xa):.1f} | {100 * stats.mean(xb):.1f}"
-                     f" | {100 * d:+.1f} | [{100 * lo:+.1f}, {100 * hi:+.1f}] | "
-                     f"{stats.mcnemar_p(wb, wa):.3g} | {wa} | {wb} |")
+        lines.append(f"| {g}{mark} | {len(pr)} | {out} | {100 * stats.mean(xa):.1f} | "
+                     f"{100 * stats.mean(xb):.1f} | {100 * d:+.1f} | [{100 * lo:+.1f}, "
+                     f"{100 * hi:+.1f}] | {stats.mcnemar_p(wb, wa):.3g} | {wa} | {wb} |")
     for table, cols in AVERAGED.items():  # one mean per benchmark, over its Avg.'s columns
         groups = [ps[(table, c)] for c in cols if (table, c) in ps]
         if len(groups) < 2:
@@ -84,7 +106,15 @@ def compare_md(rows: list[dict], a: str, b: str) -> str:
         ma = stats.mean(stats.mean(x for x, _ in g) for g in groups)
         mb = stats.mean(stats.mean(y for _, y in g) for g in groups)
         n = sum(map(len, groups))
-        lines.append(f"| {table}: mean over the {len(groups)} groups (unweighted, as Avg.) | {n} | "
-                     f"{100 * ma:.1f} | {100 * mb:.1f} | {100 * d:+.1f} | "
+        out = sum(excluded[(table, c)] for c in cols)
+        mark = PARTIAL if any((table, c) in provisional for c in cols) else ""
+        lines.append(f"| {table}: mean over the {len(groups)} groups (unweighted, as Avg.){mark} "
+                     f"| {n} | {out} | {100 * ma:.1f} | {100 * mb:.1f} | {100 * d:+.1f} | "
                      f"[{100 * lo:+.1f}, {100 * hi:+.1f}] (resampled within groups) | - | - | - |")
+    lines.append("\nLeft out: scenes with an ok row on one side only (not run by the other, or "
+                 "an error row there); they are in no pair.")
+    if provisional:
+        lines.append(f"{PARTIAL} a run behind the group has not finished, or an error row left a "
+                     "scene out that `--retry-errors` may still run: provisional, not a final "
+                     "comparison.")
     return "\n".join(lines) + "\n"

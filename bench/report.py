@@ -40,6 +40,9 @@ PLUS_NAMES = {"camera": "Cam.", "robot": "Robot", "language": "Lang.", "light": 
 #: whether upstream assets were used); runs differing in them never pool
 IDENTITY_KEYS = ("policy", "policy_config", "protocol", "max_steps", "wait_steps", "replan_steps",
                  "image_size")
+#: identity keys that only LIBERO-Plus runs have
+PLUS_ONLY = ("prompt_source", "liberoplus_assets", "classification")
+PLUS_SUITES = ("libero_plus", "libero_plus_sweep")
 PARTIAL = "\u2020"  # dagger
 UNEVEN = "\u2021"  # double dagger: the seeds of a cell cover different episodes
 
@@ -87,8 +90,12 @@ class Run:
         return {**{k: c.get(k) for k in IDENTITY_KEYS},
                 # a remote policy: the metadata frame of the server behind the URL
                 **({"server": server} if server is not None else {}),
-                "prompt_source": extra.get("prompt_source", "clean"),
-                "liberoplus_assets": bool(extra.get("liberoplus_assets")),
+                # LIBERO-Plus's own options (upstream's difficulty levels set the substitute
+                # transforms' level, else 3): a LIBERO suite's run has none of them
+                **({"prompt_source": extra.get("prompt_source", "clean"),
+                    "liberoplus_assets": bool(extra.get("liberoplus_assets")),
+                    "classification": bool(extra.get("classification"))}
+                   if c.get("suite") in PLUS_SUITES else {}),
                 **{f"versions.{k}": v for k, v in (self.manifest.get("fingerprint") or {}).items()},
                 # the files the policy loaded (policy.json): a retrained checkpoint at one path
                 **{f"versions.file.{k}": v.get("sha256_ends") for k, v in
@@ -132,12 +139,16 @@ def _short(v, whole: bool = False, field: str = "") -> str:
 
 
 def _flat(ident: dict) -> dict:
-    out = {}
-    for k, v in ident.items():
-        if isinstance(v, dict) and k == "policy_config":
-            out.update({f"{k2}": v2 for k2, v2 in v.items()})
-        else:
-            out[k] = v
+    """The identity with the policy's config spread out (``chunk=10`` reads better in a label
+    than ``policy_config={...}``); a config key that the run's own config also has
+    (``--policy-arg wait_steps=30`` beside the protocol's wait_steps) keeps its prefix, so
+    neither hides the other."""
+    out = dict(ident)
+    pc = out.pop("policy_config", None)
+    if not isinstance(pc, dict):
+        return ident
+    for k2, v2 in pc.items():
+        out[f"policy_config.{k2}" if k2 in out else k2] = v2
     return out
 
 
@@ -161,10 +172,14 @@ def _labels(runs: list[Run]) -> None:
 
         groups = {key(fl): fl for _, fl in members}
         known = [fl for k, fl in groups.items() if k is not None]
-        differ = [f for f in sorted(common) if len({json.dumps(fl.get(f), sort_keys=True,
-                                                               default=str) for fl in known}) > 1]
+        # a LIBERO-Plus option differs only between LIBERO-Plus runs
+        differ = [f for f in sorted(common) if len({
+            json.dumps(fl.get(f), sort_keys=True, default=str) for fl in known
+            if f in fl or f not in PLUS_ONLY}) > 1]
         names: dict[str | None, str] = {}
+        plus_of: dict[str, bool | None] = {}  # name -> whether its runs are LIBERO-Plus runs
         for i, (k, fl) in enumerate(sorted(groups.items(), key=lambda kv: str(kv[0]))):
+            plus = None if fl is None else any(f in fl for f in PLUS_ONLY)
             if len(groups) == 1:
                 name = pol
             elif fl is None:
@@ -172,12 +187,18 @@ def _labels(runs: list[Run]) -> None:
             else:
                 parts = []
                 for f in differ:
-                    short = {_short(o.get(f), field=f) for o in known}
-                    whole = len(short) < len({json.dumps(o.get(f), default=str) for o in known})
+                    if f in PLUS_ONLY and f not in fl:
+                        continue  # a LIBERO suite's run: the option does not apply
+                    vals = [o for o in known if f in o or f not in PLUS_ONLY]
+                    short = {_short(o.get(f), field=f) for o in vals}
+                    whole = len(short) < len({json.dumps(o.get(f), default=str) for o in vals})
                     parts.append(f"{f}={_short(fl.get(f), whole, f)}")
                 name = f"{pol} ({', '.join(parts)})" if parts else pol
-            if name in names.values():
+            # one name may cover a LIBERO suite's run and a LIBERO-Plus run (their rows fill
+            # different tables and never share a scene); within one kind, names are unique
+            if name in plus_of and plus_of[name] == plus:
                 name = f"{name} #{i + 1}"
+            plus_of.setdefault(name, plus)
             names[k] = name
         for run, fl in members:
             for r in run.rows:
@@ -193,6 +214,10 @@ def load_runs(paths) -> list[Run]:
     files = []
     for p in map(Path, paths):
         if p.is_file():
+            if not (p.name.startswith("episodes") and p.suffix == ".csv"):
+                raise BenchError(f"{p} is not an episodes file (episodes*.csv: attempts.csv holds "
+                                 "retried attempts, not results); pass its run dir or the "
+                                 "episodes.csv beside it")
             files.append(p)
         elif p.is_dir():
             files.extend(sorted(p.rglob("episodes*.csv")))
@@ -218,16 +243,23 @@ def load_runs(paths) -> list[Run]:
         raise BenchError(f"no episode rows yet under {', '.join(map(str, paths))} "
                          f"({len(runs)} run dir(s), none with a finished episode)")
     _labels(runs)
+    # one label, one row per scene: a scene in two run dirs under one label would be counted
+    # twice (the same run copied, or two runs whose configs the report cannot tell apart, such
+    # as two without a manifest)
     seen: dict[tuple[str, str], Path] = {}
+    seen_ep: set[tuple[str, str]] = set()
     for run in runs:
         for r in run.rows:
-            k = (r["_label"], r["episode_key"])
-            if k in seen:
+            k = (r["_label"], r.get("scene_key") or r["episode_key"])
+            if k in seen and seen[k] != run.path:
+                what = "the same run twice" if (r["_label"], r["episode_key"]) in seen_ep else \
+                    "two runs the report cannot tell apart"
                 raise BenchError(
-                    f"episode {r['episode_key']} of {r['_label']} is in two run dirs, {seen[k]} "
-                    f"and {run.path}: the same run twice would be counted twice; report one of "
-                    "them (move the copy aside)")
+                    f"episode {r['episode_key']} (scene {k[1]}) of {r['_label']} is in two run "
+                    f"dirs, {seen[k]} and {run.path}: {what} would be counted twice; report one "
+                    "of them (move the other aside)")
             seen[k] = run.path
+            seen_ep.add((r["_label"], r["episode_key"]))
     return runs
 
 
@@ -288,6 +320,12 @@ class Table:
         task), so its mean over seeds averages rates of unlike sets."""
         return len({frozenset(c) for c in self.cover[pol].get(col, {}).values()}) > 1
 
+    def seeds_differ(self, pol: str) -> bool:
+        """The averaged columns hold different seeds (spatial over seeds 42 and 43, the other
+        suites over 42 only), so Avg. would mix two-seed means with one-seed rates."""
+        return len({frozenset(self.cover[pol][c]) for c in self.columns
+                    if self.cover[pol].get(c)}) > 1
+
     def provisional(self, pol: str, col: str) -> bool:
         return col in self.partial[pol] or self.uneven(pol, col)
 
@@ -297,7 +335,8 @@ class Table:
 
     def final(self, pol: str) -> bool:
         """Every averaged column has rows, all from finished runs, its seeds over one set."""
-        return self.complete(pol) and not any(self.provisional(pol, c) for c in self.columns)
+        return (self.complete(pol) and not self.seeds_differ(pol)
+                and not any(self.provisional(pol, c) for c in self.columns))
 
     def pooled(self, pol: str) -> tuple[int, int]:
         k = n = 0
@@ -422,9 +461,13 @@ def environment_md(runs: list[Run]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _marks(t: Table, pol: str, cols) -> str:
-    return ((PARTIAL if t.partial[pol] & set(cols) else "")
-            + (UNEVEN if any(t.uneven(pol, c) for c in cols) else ""))
+def _marks(t: Table, pol: str, cols, over: bool = False) -> str:
+    """† and ‡ for a cell, or with ``over`` for a number over the averaged columns (Avg.,
+    Pooled): "*" where columns are missing, ‡ also where the columns hold different seeds."""
+    return (("" if not over or t.complete(pol) else "*")
+            + (PARTIAL if t.partial[pol] & set(cols) else "")
+            + (UNEVEN if any(t.uneven(pol, c) for c in cols)
+               or over and t.seeds_differ(pol) else ""))
 
 
 def _cell_md(t: Table, pol: str, col: str) -> str:
@@ -432,8 +475,7 @@ def _cell_md(t: Table, pol: str, col: str) -> str:
 
 
 def _avg_md(t: Table, pol: str) -> str:
-    mark = "" if t.complete(pol) else "*"
-    return _pct(t.avg(pol), t.digits) + mark + _marks(t, pol, t.columns)
+    return _pct(t.avg(pol), t.digits) + _marks(t, pol, t.columns, over=True)
 
 
 def markdown(tables: list[Table], detail: bool) -> str:
@@ -449,7 +491,7 @@ def markdown(tables: list[Table], detail: bool) -> str:
             avg = [_avg_md(t, pol)] if t.average else []
             after = [_cell_md(t, pol, c) for c in t.after]
             k, n = t.pooled(pol)
-            pooled = [_pct(k / n if n else None, t.digits) + _marks(t, pol, t.columns)
+            pooled = [_pct(k / n if n else None, t.digits) + _marks(t, pol, t.columns, over=True)
                       ] if plus else []
             out.append("| " + " | ".join([pol] + cells + avg + after + pooled) + " |")
             if t.substitutes[pol]:
@@ -460,7 +502,12 @@ def markdown(tables: list[Table], detail: bool) -> str:
                                              + ([""] if plus else [])) + " |")
         notes = []
         if t.average and any(not t.complete(p) for p in t.policies()):
-            notes.append("\\* Avg. over the columns present only.")
+            notes.append("\\* Avg." + (" and Pooled" if plus else "") +
+                         " over the columns present only.")
+        if t.average and any(t.seeds_differ(p) for p in t.policies()):
+            notes.append(f"{UNEVEN} on Avg." + (" and Pooled" if plus else "") +
+                         ": its columns hold different seeds (see the detail); run the missing "
+                         "seeds or report the seeds apart.")
         if any(t.partial[p] for p in t.policies()):
             notes.append(f"{PARTIAL} includes rows of a run that has not finished, or whose error "
                          "rows are excluded (see Runs): provisional, not a final number.")
@@ -518,6 +565,14 @@ def errors_md(rows: list[dict]) -> str:
         lines += ["### Episodes the policy ended itself (counted as failures)",
                   "| Policy | reason | episodes |", "|---|---|---|"]
         lines += [f"| {p} | {reason} | {n} |" for (p, reason), n in sorted(failed.items())]
+    short = collections.Counter(label_of(r) for r in rows if r["status"] == "ok"
+                                and "short_chunk" in (r.get("flags") or "").split(";"))
+    if short:
+        lines += [""] if lines else []
+        lines += ["### Episodes replanned sooner than their protocol (the policy's chunk was "
+                  "shorter than replan_steps; flags=short_chunk)", "| Policy | episodes |",
+                  "|---|---|"]
+        lines += [f"| {p} | {n} |" for p, n in sorted(short.items())]
     return "\n".join(lines) + "\n" if lines else ""
 
 

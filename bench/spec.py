@@ -1,8 +1,9 @@
 """Episode specs: plain data from which everything downstream follows.
 
 ``episode_key`` hashes what identifies an episode (suite, task, dimension, variant, init state,
-seed, policy name and config); ``scene_key`` hashes the same minus the policy, so two policies'
-rows can be paired on identical scenes.
+seed, the instruction, the perturbations that realise the variant and their fidelity, policy name
+and config); ``scene_key`` hashes the same minus the policy, so two policies' rows can be paired
+on identical scenes.
 """
 
 from __future__ import annotations
@@ -66,7 +67,12 @@ class EpisodeSpec:
     def identity(self, with_policy: bool = True) -> dict:
         d = {"suite": self.suite, "task_suite": self.task_suite, "task_id": self.task_id,
              "dimension": self.dimension, "variant": self.variant, "init_state": self.init_state,
-             "seed": self.seed}
+             "seed": self.seed,
+             # what the scene and the policy's input are made of: an official variant's name
+             # alone does not say whether it ran upstream's scene or a substitute transform,
+             # at which level, or with which prompt (since 0.3)
+             "instruction": self.instruction, "perturbations": self.perturbations,
+             "fidelity": self.fidelity}
         if with_policy:
             d.update(policy=self.policy, policy_config=self.policy_config)
         return d

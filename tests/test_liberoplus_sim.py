@@ -33,5 +33,5 @@ def test_official_sample_two_seeds_report_compare_reference(tmp_path):
                     "paper", check=True).stdout
     assert "| Policy | Cam. | Robot | Lang. | Light | Bg. | Noise | Layout | Avg. | Pooled |" in rep
     assert "| random | 0.00 |" in rep and "substitute share" in rep
-    assert "Paired comparison: random - noop" in rep and "| all (pooled) | 14 |" in rep
+    assert "Paired comparison: random - noop" in rep and "| all (pooled) | 14 | 0 |" in rep
     assert "*DreamWAM* | *paper (reference)* | *53.78*" in rep

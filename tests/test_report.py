@@ -115,7 +115,7 @@ def test_compare_known_answer(tmp_path):
             rows.append(r)
     d = write(tmp_path, rows)
     md = report.render([d], compare=("A", "B"))
-    assert "| camera | 6 | 66.7 | 33.3 | +33.3 |" in md
+    assert "| camera\u2020 | 6 | 0 | 66.7 | 33.3 | +33.3 |" in md
     assert f"| {stats.mcnemar_p(1, 3):.3g} | 3 | 1 |" in md
     assert stats.mcnemar_p(1, 3) == pytest.approx(0.625)
     from bench.errors import BenchError
@@ -234,8 +234,8 @@ def test_compare_mean_over_groups_and_markdown_only(tmp_path):
                 rows.append(r)
     d = write(tmp_path, rows)
     md = report.render([d], compare=("A", "B"))
-    assert "| all (pooled) | 110 | 9.1 | 0.0 | +9.1 |" in md
-    assert "| LIBERO-Plus: mean over the 2 groups (unweighted, as Avg.) | 110 | 50.0 | 0.0 | " \
+    assert "| all (pooled)\u2020 | 110 | 0 | 9.1 | 0.0 | +9.1 |" in md
+    assert "| LIBERO-Plus: mean over the 2 groups (unweighted, as Avg.)\u2020 | 110 | 0 | 50.0 | 0.0 | " \
            "+50.0 | " \
            "[+50.0, +50.0]" in md
     lo_hi = stats.stratified_bootstrap([[(1, 0), (0, 0)], [(1, 1)]])
@@ -335,9 +335,9 @@ def test_compare_means_are_per_benchmark_over_avgs_columns(tmp_path):
                 r["scene_key"] = f"{dim}{i}"
                 rows.append(r)
     md = report.render([write(tmp_path, rows)], compare=("A", "B"))
-    assert "| LIBERO: mean over the 2 groups (unweighted, as Avg.) | 8 | 100.0 | 0.0 | +100.0" in md
-    assert "| LIBERO-Plus: mean over the 2 groups (unweighted, as Avg.) | 8 | 100.0 | 0.0 |" in md
-    assert "| LIBERO: libero_90 | 4 | 0.0 | 100.0 | -100.0 |" in md
+    assert "| LIBERO: mean over the 2 groups (unweighted, as Avg.)\u2020 | 8 | 0 | 100.0 | 0.0 | +100.0" in md
+    assert "| LIBERO-Plus: mean over the 2 groups (unweighted, as Avg.)\u2020 | 8 | 0 | 100.0 | 0.0 |" in md
+    assert "| LIBERO: libero_90\u2020 | 4 | 0 | 0.0 | 100.0 | -100.0 |" in md
 
 
 def test_the_environment_that_produced_the_rows_is_reported(tmp_path):
@@ -373,3 +373,124 @@ def test_the_environment_that_produced_the_rows_is_reported(tmp_path):
     assert [ln.split(" | ")[0] for ln in table] == [
         "| p (versions.gl=...M 15.0.6, 256 bits) / 4.5 Mesa 22.3.6)",
         "| p (versions.gl=...M 15.0.6, 256 bits) / 4.5 Mesa 23.2.1)"]
+
+
+def test_a_policy_arg_that_names_a_protocol_knob_is_not_hidden_by_it(tmp_path):
+    """``--policy-arg wait_steps=30`` (a WAM's own knob, the protocol's default spelled out)
+    changes every episode key but not the run's wait_steps: the two runs are two labels, never
+    one label counting each scene twice. Two runs the report cannot tell apart (no manifests)
+    covering the same scenes are refused, not pooled."""
+    from bench.errors import BenchError
+
+    def rows_of(tag):
+        out = []
+        for i in range(4):
+            r = row("p", "libero_goal", 42, int(i < 2), key=f"{tag}{i}")
+            r["scene_key"] = f"scene{i}"
+            out.append(r)
+        return out
+
+    plain = manifest(4, wait_steps=30)
+    spelled = manifest(4, wait_steps=30)
+    spelled["config"]["policy_config"] = {"wait_steps": 30}
+    write(tmp_path, rows_of("a"), "plain", plain)
+    write(tmp_path, rows_of("b"), "spelled", spelled)
+    t = report.build_tables(report.load([tmp_path]))[0]
+    assert t.policies() == ["p (policy_config.wait_steps=30)", "p (policy_config.wait_steps=null)"]
+    for pol in t.policies():
+        assert t.counts[pol]["libero_goal"][42] == [2, 4]  # each scene once per label
+    write(tmp_path / "bare", rows_of("c"), "one")
+    write(tmp_path / "bare", rows_of("d"), "two")
+    with pytest.raises(BenchError, match="two runs the report cannot tell apart would be counted "
+                                         "twice"):
+        report.load([tmp_path / "bare"])
+    write(tmp_path / "copy", rows_of("e"), "one")
+    write(tmp_path / "copy", rows_of("e"), "two")
+    with pytest.raises(BenchError, match="the same run twice would be counted twice"):
+        report.load([tmp_path / "copy"])
+
+
+def test_liberoplus_options_split_only_liberoplus_runs(tmp_path):
+    """--classification sets the substitute transforms' level: two LIBERO-Plus runs that differ
+    in it are two labels. A LIBERO suite's run has no such option, so it keeps the plain name
+    beside a LIBERO-Plus run (their rows fill different tables), and --compare finds it."""
+    plus = [row("p", "libero_goal", 42, 1, dimension="light", plus=True) for _ in range(2)]
+    for i, r in enumerate(plus):
+        r["scene_key"] = f"light{i}"
+    write(tmp_path, plus, "plus", manifest(2, suite="libero_plus",
+                                           extra={"liberoplus_assets": "/data/assets.zip"}))
+    lib = [row(pol, "libero_goal", 42, s) for pol, s in (("p", 1), ("q", 0))]
+    for i, r in enumerate(lib):
+        r["scene_key"] = "g0"
+    write(tmp_path, lib[:1], "libero", manifest(1, suite="libero_goal"))
+    write(tmp_path, lib[1:], "libero_q", manifest(1, policy="q", suite="libero_goal"))
+    md = report.render([tmp_path], compare=("p", "q"))
+    assert "| p | - | - | - | 100.00 | - | - | - | 100.00* | 100.00* |" in md  # LIBERO-Plus
+    assert "| p | - | - | 100.0 | - |" in md and "| q | - | - | 0.0 | - |" in md  # LIBERO
+    labels = {r["_label"] for r in report.load([tmp_path])}
+    assert labels == {"p", "q"}
+    assert "Paired comparison: p - q" in md
+    write(tmp_path, plus, "plus_levels", manifest(2, suite="libero_plus", extra={
+        "liberoplus_assets": "/data/assets.zip", "classification": "c.json"}))
+    labels = {r["_label"] for r in report.load([tmp_path])}
+    assert labels == {"p", "q", "p (classification=False)", "p (classification=True)"}
+
+
+def test_avg_over_columns_with_different_seeds_is_marked_and_not_final(tmp_path):
+    """Spatial over seeds 42 and 43, Goal over 42 only: Avg. would mix a two-seed mean with a
+    one-seed rate, so it is marked and not final; Pooled over missing dimensions is marked."""
+    rows = [row("p", "libero_spatial", s, 1) for s in (42, 43)] + [row("p", "libero_goal", 42, 0)]
+    d = write(tmp_path, rows, "lib", manifest(3, seeds=[42, 43]))
+    md = report.render([d])
+    assert "| p | 100.0 | - | 0.0 | - | 50.0*\u2021 |" in md
+    assert "\u2021 on Avg.: its columns hold different seeds" in md
+    rec = [r for r in json.loads(report.render([d], fmt="json")) if r["column"] == "Avg."][0]
+    assert rec["final"] is False
+    plus = [row("p", "libero_goal", 42, 1, dimension=dim, plus=True) for dim in ("camera", "noise")]
+    d = write(tmp_path, plus, "plus", manifest(2, suite="libero_plus"))
+    md = report.render([d])
+    assert "| p | 100.00 | - | - | - | - | 100.00 | - | 100.00* | 100.00* |" in md
+    assert "\\* Avg. and Pooled over the columns present only." in md
+
+
+def test_an_attempts_file_is_not_read_as_results(tmp_path):
+    from bench.errors import BenchError
+
+    d = write(tmp_path, [row("p", "libero_goal", 42, 1)])
+    (d / "attempts.csv").write_text((d / "episodes.csv").read_text())
+    with pytest.raises(BenchError, match="is not an episodes file"):
+        report.render([d / "attempts.csv"])
+    assert "| p |" in report.render([d / "episodes.csv"])
+
+
+def test_compare_counts_left_out_scenes_and_marks_provisional_groups(tmp_path):
+    """Finished runs: B's error row leaves one camera scene out (and may still be retried, so
+    camera is provisional); a noise scene A alone ran is left out too but final."""
+    a, b = [], []
+    for i, (dim, xa, xb) in enumerate([("camera", 1, 0), ("camera", 1, None), ("noise", 0, 0),
+                                       ("noise", 1, 1), ("noise", 1, "-")]):
+        ra = row("A", "libero_goal", 42, xa, dimension=dim, plus=True)
+        ra["scene_key"] = f"s{i}"
+        a.append(ra)
+        if xb == "-":
+            continue
+        rb = row("B", "libero_goal", 42, xb if xb is not None else "",
+                 status="ok" if xb is not None else "error", dimension=dim, plus=True,
+                 error="" if xb is not None else "step: boom")
+        rb["scene_key"] = f"s{i}"
+        b.append(rb)
+    write(tmp_path, a, "a", manifest(5, policy="A", suite="libero_plus"))
+    write(tmp_path, b, "b", manifest(4, policy="B", suite="libero_plus"))
+    md = report.render([tmp_path], compare=("A", "B"))
+    assert "| camera\u2020 | 1 | 1 | 100.0 | 0.0 | +100.0 |" in md
+    assert "| noise | 2 | 1 | 50.0 | 50.0 | +0.0 |" in md
+    assert "| all (pooled)\u2020 | 3 | 2 |" in md
+    assert "Left out: scenes with an ok row on one side only" in md
+
+
+def test_short_chunks_are_counted_in_the_report(tmp_path):
+    rows = [row("p", "libero_goal", 42, 1) for _ in range(3)]
+    rows[0]["flags"] = "short_chunk"
+    rows[1]["flags"] = "broken_rewrite;short_chunk"
+    md = report.render([write(tmp_path, rows)])
+    assert "Episodes replanned sooner than their protocol" in md and "| p | 2 |" in md
