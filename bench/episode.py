@@ -4,6 +4,8 @@ Non-obvious behaviours:
 - The first ``wait_steps`` steps send the no-op action while objects settle; the policy is not
   asked and success is not checked (as openpi and Fast-WAM do). They do not count in ``steps``.
 - The policy returns a chunk; the first ``replan_steps`` rows are executed, then it is asked again.
+  A shorter chunk is executed whole and the policy asked sooner; the row is flagged
+  ``short_chunk`` (the protocol's replan did not hold for it).
 - Success is the env's ``done`` (the BDDL goal holds); ``steps`` counts policy-driven steps.
 - Any exception is re-raised as EpisodeError tagged by phase, so the runner records an infra
   error instead of a policy failure; except a chunk with NaN or inf in it, which is the policy's
@@ -39,7 +41,11 @@ class InvalidAction(EpisodeError):
 
 
 def check_chunk(chunk) -> np.ndarray:
-    a = np.asarray(chunk, dtype=np.float64)
+    try:  # a dict, ragged rows, a CUDA tensor: the policy's output, not the worker, is wrong
+        a = np.asarray(chunk, dtype=np.float64)
+    except (TypeError, ValueError, RuntimeError) as e:
+        raise EpisodeError("policy", f"action chunk must be a [k, 7] array of numbers, got "
+                           f"{type(chunk).__name__} ({type(e).__name__}: {e})") from None
     if a.ndim == 1 and a.shape[0] == 7:
         a = a[None]
     if a.ndim != 2 or a.shape[1] != 7 or a.shape[0] == 0:
@@ -81,6 +87,7 @@ def episode_steps(env, policy, spec, init_state, perturbations=(), recorder=None
             _phase("render", recorder.add, _phase("render", env.images))
     plan: collections.deque = collections.deque()
     steps, success = 0, False
+    short = None  # the fewest rows of a chunk shorter than replan_steps: replanned sooner
     while steps < spec.max_steps:
         if not plan:
             if policy.needs_images:
@@ -91,7 +98,9 @@ def episode_steps(env, policy, spec, init_state, perturbations=(), recorder=None
             except InvalidAction as e:
                 return {"success": 0, "steps": steps, "instruction": instruction,
                         "wall_s": round(time.perf_counter() - t0, 3),
-                        "invalid_action": e.message}
+                        "invalid_action": e.message, "short_chunk": short}
+            if len(chunk) < spec.replan_steps:
+                short = len(chunk) if short is None else min(short, len(chunk))
             plan.extend(chunk[: spec.replan_steps])
         action = plan.popleft()
         obs, _, done, _, _ = _phase("step", env.step, action, bool(recorder) or
@@ -103,7 +112,7 @@ def episode_steps(env, policy, spec, init_state, perturbations=(), recorder=None
             success = True
             break
     return {"success": int(success), "steps": steps, "instruction": instruction,
-            "wall_s": round(time.perf_counter() - t0, 3)}
+            "wall_s": round(time.perf_counter() - t0, 3), "short_chunk": short}
 
 
 def run_episode(env, policy, spec, init_state, perturbations=(), recorder=None) -> dict:

@@ -36,3 +36,14 @@ class PolicyActorLost(BaseException):
     no per-phase handler turns it into an error row that would burn the episode's retries. The
     env actor reports it to the driver, which restarts the policy actor and the env actor.
     """
+
+
+class RunStopped(BaseException):
+    """The run cannot go on: every later episode would fail the same way (the server behind a
+    remote policy's URL was replaced by another model). A BaseException for the reason
+    PolicyActorLost is one: no per-episode handler may turn it into an error row. The worker
+    reports it and ``bench run`` stops with its message, keeping the rows so far."""
+
+    def __init__(self, message: str):
+        super().__init__(message)
+        self.message = message

@@ -181,6 +181,11 @@ class LocalExecutor:
         self.workers: dict[int, dict] = {}
         self.next_wid = 0
         self.attempts: collections.Counter = collections.Counter()
+        #: episodes whose last attempt failed in a batch of several: retried alone, so that one
+        #: episode that crashes its worker or its batched policy call does not take the same
+        #: batch-mates down on every attempt
+        self.solo: set[str] = set()
+        self.batch_size: dict[str, int] = {}
         self.k = max(1, opts.envs_per_worker)
         if self.k > 1:
             from policies import policy_class
@@ -275,17 +280,34 @@ class LocalExecutor:
         return None
 
     def take_batch(self, w: dict) -> list[EpisodeSpec]:
-        """Up to ``envs_per_worker`` specs for one worker, all from one scene."""
+        """Up to ``envs_per_worker`` specs for one worker, all from one scene; an episode being
+        retried after a failed batch goes alone."""
         batch: list[EpisodeSpec] = []
         while len(batch) < self.k:
             spec = self.next_spec(w)
             if spec is None:
                 break
+            if batch and spec.episode_key in self.solo:  # next time, on its own
+                self.groups.setdefault(spec.scene, collections.deque()).appendleft(spec)
+                break
             self.attempts[spec.episode_key] += 1
             batch.append(spec)
-            if not self.groups.get(spec.scene):
+            if spec.episode_key in self.solo or not self.groups.get(spec.scene):
                 break
+        for s in batch:
+            self.batch_size[s.episode_key] = len(batch)
         return batch
+
+    def deadline(self, n: int) -> float:
+        """The watchdog's limit for a batch of ``n`` lockstep episodes: they step one after
+        another, so ``--episode-timeout`` per episode in it."""
+        return self.opts.episode_timeout * max(1, n)
+
+    def timeout_reason(self, n: int) -> str:
+        if n <= 1:
+            return f"timeout: episode exceeded {self.opts.episode_timeout:g} s (watchdog)"
+        return (f"timeout: a batch of {n} lockstep episodes exceeded {self.deadline(n):g} s "
+                f"({self.opts.episode_timeout:g} s per episode, watchdog)")
 
     def assign(self) -> None:
         for w in self.workers.values():
@@ -294,7 +316,7 @@ class LocalExecutor:
                 if not batch:
                     return
                 w["specs"] = {s.episode_key: s for s in batch}
-                w["since"] = time.time()
+                w["since"], w["n"] = time.time(), len(batch)
                 w["inbox"].put([(s.to_dict(), self.attempts[s.episode_key]) for s in batch])
 
     def handle(self, msg) -> int:
@@ -317,6 +339,8 @@ class LocalExecutor:
             if wid < self.n_initial:  # a start that fails: the config, the policy, the machine
                 raise BenchError(payload)
             self.give_up(wid, payload)
+        elif kind == "stop":  # what every later episode would hit: the run stops here
+            raise BenchError(payload)
         elif kind == "start":
             w["since"] = time.time()
         elif kind == "row":
@@ -327,6 +351,8 @@ class LocalExecutor:
     def record(self, spec: EpisodeSpec, row: dict) -> int:
         """Write a finished attempt; return 1 when the key is settled, 0 when it is retried."""
         if row["status"] != "ok" and self.attempts[spec.episode_key] <= self.opts.retries:
+            if self.batch_size.get(spec.episode_key, 1) > 1:
+                self.solo.add(spec.episode_key)
             self.rd.append_attempt(row)
             self.groups.setdefault(spec.scene, collections.deque()).appendleft(spec)
             self.groups.move_to_end(spec.scene, last=False)
@@ -389,7 +415,7 @@ class LocalExecutor:
         for wid, w in list(self.workers.items()):
             alive = w["proc"].is_alive()
             hung = (w["specs"] and w["since"] is not None
-                    and time.time() - w["since"] > self.opts.episode_timeout)
+                    and time.time() - w["since"] > self.deadline(w.get("n", 1)))
             stuck = not w["ready"] and time.monotonic() - w["spawned"] > START_TIMEOUT_S
             if alive and not hung and not stuck:
                 continue
@@ -412,7 +438,7 @@ class LocalExecutor:
                       file=sys.stderr)
                 continue
             if hung:
-                reason = f"timeout: episode exceeded {self.opts.episode_timeout:g} s (watchdog)"
+                reason = self.timeout_reason(w.get("n", 1))
             else:
                 reason = f"worker: process died (exit code {w['proc'].exitcode})"
             settled += self.drain(w)  # what it wrote before it went counts (a row, a fatal)

@@ -18,7 +18,7 @@ import zlib
 
 import numpy as np
 
-from bench.errors import BenchError, EpisodeError
+from bench.errors import BenchError, EpisodeError, RunStopped
 from bench.spec import EpisodeSpec, canonical_json
 
 MAX_SCENES = 1  # built scenes kept per worker (LRU); one LIBERO scene holds ~1.7 GB here
@@ -146,7 +146,7 @@ class Worker:
         row = base_row(spec)
         row.update(attempt=attempt, protocol=self.protocol, worker=self.wid)
         st = {"spec": spec, "row": row, "slot": slot, "t0": time.perf_counter(), "gen": None,
-              "obs": None, "recorder": None, "scene": None, "policy_s": 0.0}
+              "obs": None, "recorder": None, "scene": None, "policy_s": 0.0, "done": False}
         try:
             perts = self.perturbations(spec)
             st["scene"] = self.scene_for(spec, perts)
@@ -180,12 +180,14 @@ class Worker:
             st["obs"] = None
             out = dict(stop.value)
             invalid = out.pop("invalid_action", None)
+            short = out.pop("short_chunk", None)
             # policy_s: the worker's timing of the calls that answered this episode
             st["row"].update(out, status="ok", error="", policy_s=round(st["policy_s"], 3))
             if invalid:  # a failure the policy caused: counted, and said why
                 st["row"]["error"] = f"invalid_action: {invalid}"
-                st["row"]["flags"] = ";".join(filter(None, [st["row"].get("flags"),
-                                                            "invalid_action"]))
+                self.flag(st["row"], "invalid_action")
+            if short is not None:  # its chunks were shorter than the protocol's replan
+                self.flag(st["row"], "short_chunk")
             if st["recorder"]:
                 try:
                     st["recorder"].close(bool(out["success"]))
@@ -195,6 +197,10 @@ class Worker:
             self.finish(st)
         except (EpisodeError, BenchError) as e:
             self.fail(st, e)
+
+    @staticmethod
+    def flag(row: dict, flag: str) -> None:
+        row["flags"] = ";".join(filter(None, [row.get("flags"), flag]))
 
     def fail(self, st: dict, e: Exception) -> None:
         phase = getattr(e, "phase", "config")
@@ -216,11 +222,24 @@ class Worker:
     def run(self, spec: EpisodeSpec, attempt: int = 1) -> dict:
         return self.run_batch([(spec, attempt)])[0]
 
-    def run_batch(self, items: list) -> list[dict]:
-        """K episodes in lockstep: one policy call per round for every env that needs a chunk."""
+    def run_batch(self, items: list, emit=None) -> list[dict]:
+        """K episodes in lockstep: one policy call per round for every env that needs a chunk.
+        ``emit(row)`` is called as each episode ends, so that a crash later in the batch loses
+        only the episodes still running."""
         from bench.episode import _phase
 
-        states = [self.start(spec, attempt, slot) for slot, (spec, attempt) in enumerate(items)]
+        emitted: set[int] = set()
+
+        def flush():
+            for i, st in enumerate(states):
+                if st["done"] and i not in emitted and emit is not None:
+                    emitted.add(i)
+                    emit(st["row"])
+
+        states = []
+        for slot, (spec, attempt) in enumerate(items):
+            states.append(self.start(spec, attempt, slot))
+            flush()
         while True:
             pending = [st for st in states if st["obs"] is not None]
             if not pending:
@@ -238,15 +257,22 @@ class Worker:
                     dt = time.perf_counter() - tp
                     for st in pending:  # each waited for the whole batched call
                         st["policy_s"] += dt
-                    if len(chunks) != len(pending):
-                        raise EpisodeError("policy", f"act_batch returned {len(chunks)} chunks "
-                                           f"for {len(pending)} observations")
+                    try:  # a list of chunks, or an array [K, H, 7]
+                        n = len(chunks)
+                    except TypeError:
+                        n = type(chunks).__name__
+                    if n != len(pending):
+                        raise EpisodeError("policy", f"act_batch returned {n} chunks for "
+                                           f"{len(pending)} observations (one chunk per "
+                                           "observation is needed)")
             except EpisodeError as e:
                 for st in pending:
                     self.fail(st, e)
+                flush()
                 continue
             for st, chunk in zip(pending, chunks):
                 self.advance(st, chunk)
+            flush()
         return [st["row"] for st in states]
 
     def close(self):
@@ -332,6 +358,9 @@ def worker_main(wid: int, args: dict, inbox, outbox) -> None:
         items = [(EpisodeSpec.from_dict(d), attempt) for d, attempt in msg]
         worker.slots = max(worker.slots, len(items))
         outbox.send(("start", wid, [s.episode_key for s, _ in items]))
-        for row in worker.run_batch(items):
-            outbox.send(("row", wid, row))
+        try:
+            worker.run_batch(items, emit=lambda row: outbox.send(("row", wid, row)))
+        except RunStopped as e:  # the rows sent so far stand; the run stops
+            outbox.send(("stop", wid, e.message))
+            return
     worker.close()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import zlib
+
 import numpy as np
 
 from policies.base import EpisodeInfo, Policy
@@ -36,7 +38,10 @@ class RandomPolicy(Policy):
         self._rng = np.random.default_rng(0)
 
     def reset(self, episode: EpisodeInfo) -> None:
-        ss = np.random.SeedSequence([episode.seed + self.seed_offset, episode.task_id,
+        # the suite too (task 3 of libero_goal and of libero_10 are different tasks); a
+        # perturbed episode draws the same actions as its clean twin (common random numbers)
+        ss = np.random.SeedSequence([episode.seed + self.seed_offset,
+                                     zlib.crc32(episode.task_suite.encode()), episode.task_id,
                                      episode.init_state])
         self._rng = np.random.default_rng(ss)
 

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from bench.errors import BenchError, EpisodeError
+from bench.errors import BenchError, EpisodeError, RunStopped
 from policies import codec
 from policies.base import EpisodeInfo, Policy
 from policies.wam import proprio_state
@@ -135,10 +135,12 @@ class RemotePolicy(Policy):
                 conn, md = self._connect_once()
                 if self._connected_once and md != self.server_metadata:
                     conn.close()
-                    raise EpisodeError("policy", f"the server at {self.url} changed: its metadata "
-                                       "frame differs from the first connection's (another model "
-                                       "or checkpoint behind the same URL); rows of this run came "
-                                       "from the first one, so pass a new --out")
+                    # every later episode would hit it: the run stops (bench.errors.RunStopped)
+                    raise RunStopped(f"the server at {self.url} changed: its metadata frame "
+                                     "differs from the first connection's (another model or "
+                                     "checkpoint behind the same URL); the rows so far came from "
+                                     "the first one: serve it again and rerun to resume, or pass "
+                                     "a new --out")
                 self._conn, self.server_metadata, self._connected_once = conn, md, True
                 return
             except InvalidStatus as e:  # 401 / 403 etc.: retrying will not help

@@ -116,3 +116,54 @@ class TornWriteOncePolicy(_OncePer):
                     os.write(c.fileno(), struct.pack("!i", 4096) + b"half a row")
             os._exit(9)
         return super().act(obs)
+
+
+class DictChunkPolicy(RandomPolicy):
+    """Returns openpi's reply dict instead of the chunk inside it."""
+
+    name = "dict_chunk"
+
+    def act(self, obs):
+        return {"actions": super().act(obs)}
+
+
+class BatchFaultsPolicy(RandomPolicy):
+    """A batch-capable policy that misbehaves in a batch (``--envs-per-worker 2``), by ``mode``:
+
+    - ``crash_in_batch``: kills its worker whenever init state 0 is in a batched call with
+      another episode (alone, it acts normally);
+    - ``nan_then_crash``: ends init state 1 at its first query (a NaN chunk: a finished,
+      failed episode), then kills the worker once while init state 0 goes on alone.
+    """
+
+    name = "batch_faults"
+    batched = True
+
+    def __init__(self, marker_dir: str, mode: str, **config):
+        super().__init__(**config)
+        self.marker_dir, self.mode = Path(marker_dir), mode
+        self.config.update(marker_dir=marker_dir, mode=mode)
+        self.init_of: dict[str, int] = {}
+
+    def reset(self, episode):
+        super().reset(episode)
+        self.init_of[episode.episode_key] = episode.init_state
+
+    def act_batch(self, observations):
+        inits = [self.init_of[o["episode_key"]] for o in observations]
+        if self.mode == "crash_in_batch" and 0 in inits:
+            os.kill(os.getpid(), signal.SIGKILL)
+        out = [super(BatchFaultsPolicy, self).act(o) for o in observations]
+        if self.mode == "nan_then_crash":
+            for i, init in enumerate(inits):
+                if init == 1:
+                    out[i] = np.full_like(out[i], np.nan)
+        return out
+
+    def act(self, obs):
+        marker = self.marker_dir / f"{self.name}-{obs['episode_key']}"
+        if self.mode == "nan_then_crash" and self.init_of[obs["episode_key"]] == 0 \
+                and not marker.exists():
+            marker.write_text("1")
+            os.kill(os.getpid(), signal.SIGKILL)
+        return super().act(obs)

@@ -73,14 +73,19 @@ def test_success_stops_the_episode():
     assert out["success"] == 1 and out["steps"] == 7
 
 
-def test_short_chunk_is_requeried():
+def test_short_chunk_is_requeried_and_said():
+    """A chunk shorter than replan_steps runs whole and the policy is asked sooner; the outcome
+    says so (the row's flags get short_chunk), since the protocol's replan did not hold."""
     env, pol = FakeEnv(), CountingPolicy(chunk=2)
-    run_episode(env, pol, spec(max_steps=6), init_state=None)
-    assert pol.calls == 3
+    out = run_episode(env, pol, spec(max_steps=6), init_state=None)
+    assert pol.calls == 3 and out["short_chunk"] == 2
+    assert run_episode(FakeEnv(), CountingPolicy(chunk=5), spec(), None)["short_chunk"] is None
 
 
 @pytest.mark.parametrize("bad, msg", [(np.zeros((3, 6)), "shape"), (np.full((2, 7), np.nan), "NaN"),
-                                      (np.zeros((0, 7)), "shape")])
+                                      (np.zeros((0, 7)), "shape"),
+                                      ({"actions": np.zeros((5, 7))}, "array of numbers, got dict"),
+                                      ([[0.0] * 7, [0.0] * 6], "array of numbers, got list")])
 def test_bad_chunks_are_refused(bad, msg):
     with pytest.raises(EpisodeError, match=msg) as e:
         check_chunk(bad)

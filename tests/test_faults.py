@@ -31,6 +31,9 @@ def base(out, policy, n=2, *extra):
 @pytest.mark.parametrize("policy, reason", [
     ("tests.faulty:RaisingPolicy", "policy: RuntimeError: injected policy failure"),
     ("tests.faulty:WrongShapePolicy", "policy: action chunk must have shape [k, 7], got [4, 6]"),
+    # a malformed chunk is the policy's error row, not a dead worker
+    ("tests.faulty:DictChunkPolicy", "policy: action chunk must be a [k, 7] array of numbers, "
+                                     "got dict (TypeError: "),
 ])
 def test_policy_faults_are_errors_retried_then_final(tmp_path, policy, reason):
     out = tmp_path / "r"
@@ -38,7 +41,7 @@ def test_policy_faults_are_errors_retried_then_final(tmp_path, policy, reason):
     assert p.returncode == 1 and "2 errored for good" in p.stderr
     rs = rows(out)
     assert len(rs) == 2 and len({r["episode_key"] for r in rs}) == 2
-    assert all(r["status"] == "error" and r["error"] == reason and r["success"] == ""
+    assert all(r["status"] == "error" and r["error"].startswith(reason) and r["success"] == ""
                and r["attempt"] == "2" for r in rs)
     assert len(attempts(out)) == 2  # the first attempts, kept for the record
     rep = run_bench("report", str(out), check=True).stdout
@@ -75,6 +78,37 @@ def test_worker_killed_mid_episode_is_replaced_and_retried(tmp_path):
     assert crashed["attempt"] == "2"
     att = attempts(out)
     assert len(att) == 1 and att[0]["error"].startswith("worker: process died (exit code -9)")
+
+
+def test_an_episode_that_kills_its_batch_is_retried_alone(tmp_path):
+    """With --envs-per-worker 2, init state 0 kills the worker whenever it is batched with
+    another episode: both episodes lose their first attempt, and each is retried alone, so
+    the healthy one is not lost with it on every attempt."""
+    out = tmp_path / "r"
+    p = run_bench(*base(out, "tests.faulty:BatchFaultsPolicy", 2, "--envs-per-worker", "2",
+                        "--retries", "1", "--policy-arg", f"marker_dir={tmp_path}",
+                        "--policy-arg", "mode=crash_in_batch"))
+    assert p.returncode == 0, p.stderr
+    rs = rows(out)
+    assert sorted((r["init_state"], r["status"], r["attempt"]) for r in rs) == [
+        ("0", "ok", "2"), ("1", "ok", "2")]
+    att = attempts(out)
+    assert len(att) == 2 and all(a["error"].startswith("worker: process died") for a in att)
+
+
+def test_an_episode_that_ended_in_a_batch_keeps_its_row_when_the_worker_dies(tmp_path):
+    """Init state 1 ends at its first query (a NaN chunk, a counted failure); the worker then
+    dies while init state 0 goes on alone: only init state 0 is lost and retried."""
+    out = tmp_path / "r"
+    p = run_bench(*base(out, "tests.faulty:BatchFaultsPolicy", 2, "--envs-per-worker", "2",
+                        "--policy-arg", f"marker_dir={tmp_path}",
+                        "--policy-arg", "mode=nan_then_crash"))
+    assert p.returncode == 0, p.stderr
+    rs = {r["init_state"]: r for r in rows(out)}
+    assert rs["1"]["attempt"] == "1" and rs["1"]["error"].startswith("invalid_action")
+    assert rs["0"]["attempt"] == "2" and rs["0"]["status"] == "ok"
+    att = attempts(out)
+    assert [a["init_state"] for a in att] == ["0"]
 
 
 def test_a_replacement_that_cannot_start_leaves_the_sweep_to_the_others(tmp_path):

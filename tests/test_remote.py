@@ -13,7 +13,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from bench.errors import BenchError, EpisodeError  # noqa: E402
+from bench.errors import BenchError, EpisodeError, RunStopped  # noqa: E402
 from policies import codec, make_policy  # noqa: E402
 from policies.base import EpisodeInfo  # noqa: E402
 from tests.standins.serving import FakeServer, ServeProcess, free_port  # noqa: E402
@@ -243,7 +243,7 @@ def test_a_server_that_stops_reading_cannot_block_a_send_past_the_timeout():
         lsock.close()
 
 
-def test_a_reconnect_that_finds_another_server_fails_instead_of_mixing_rows():
+def test_a_reconnect_that_finds_another_server_stops_instead_of_mixing_rows():
     """The run dir keeps the first connection's metadata frame; a model swapped behind the URL
     while the run reconnects must not answer the rest of its episodes."""
     srv = scripted(["close"])
@@ -255,7 +255,7 @@ def test_a_reconnect_that_finds_another_server_fails_instead_of_mixing_rows():
         srv.stop()
     srv2 = scripted_on(srv.port, [codec.encode({"actions": np.zeros((5, 7))})], name="other")
     try:
-        with pytest.raises(EpisodeError, match="^policy: the server at .* changed") as e:
+        with pytest.raises(RunStopped, match="^the server at .* changed") as e:
             pol.reset(EP)
         assert "cannot connect" not in str(e.value)  # refused at once, not retried
         assert pol.metadata()["server"] == {"name": "fake"}

@@ -80,6 +80,37 @@ def test_lost_connection_restarts_the_episode_cleanly(tmp_path):
 
 
 @pytest.mark.sim
+def test_a_reconnect_that_finds_another_model_stops_the_run(tmp_path):
+    """The first connection dies at its first request; the reconnect finds another model behind
+    the URL. Every later episode would find it too, so the run stops with one line (the rows so
+    far kept) instead of filling episodes.csv with error rows."""
+    state = {"connections": 0}
+    lock = threading.Lock()
+
+    def handler(conn):
+        with lock:
+            state["connections"] += 1
+            first = state["connections"] == 1
+        conn.send(codec.encode({"name": "v1" if first else "v2"}))
+        for msg in conn:
+            conn.close()
+            return
+
+    srv = FakeServer(handler)
+    try:
+        proc = bench_run(srv.url, tmp_path / "run", "--retries", "2", "--episodes-per-task", "2")
+    finally:
+        srv.stop()
+    assert proc.returncode == 2, proc.stderr[-3000:]
+    err = proc.stderr.strip().splitlines()
+    assert "changed: its metadata frame differs" in err[-1] and "Traceback" not in proc.stderr
+    assert not list(csv.DictReader((tmp_path / "run" / "episodes.csv").open()))
+    failed = list(csv.DictReader((tmp_path / "run" / "attempts.csv").open()))
+    assert len(failed) == 1 and "lost connection" in failed[0]["error"]
+    assert state["connections"] == 2  # no episode went on against the other model
+
+
+@pytest.mark.sim
 def test_another_server_behind_the_same_url_is_refused(tmp_path):
     """Shard 0 ran against a server of `random`; shard 1 finds `noop` on the same port: its
     rows would mix two policies under one label, so the run dir refuses them."""
