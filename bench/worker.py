@@ -362,5 +362,5 @@ def worker_main(wid: int, args: dict, inbox, outbox) -> None:
             worker.run_batch(items, emit=lambda row: outbox.send(("row", wid, row)))
         except RunStopped as e:  # the rows sent so far stand; the run stops
             outbox.send(("stop", wid, e.message))
-            return
+            break
     worker.close()

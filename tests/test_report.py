@@ -433,7 +433,7 @@ def test_liberoplus_options_split_only_liberoplus_runs(tmp_path):
     write(tmp_path, plus, "plus_levels", manifest(2, suite="libero_plus", extra={
         "liberoplus_assets": "/data/assets.zip", "classification": "c.json"}))
     labels = {r["_label"] for r in report.load([tmp_path])}
-    assert labels == {"p", "q", "p (classification=False)", "p (classification=True)"}
+    assert labels == {"p", "q", "p (classification=false)", "p (classification=true)"}
 
 
 def test_avg_over_columns_with_different_seeds_is_marked_and_not_final(tmp_path):
