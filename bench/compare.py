@@ -106,13 +106,17 @@ def compare_md(rows: list[dict], a: str, b: str) -> str:
         ma = stats.mean(stats.mean(x for x, _ in g) for g in groups)
         mb = stats.mean(stats.mean(y for _, y in g) for g in groups)
         n = sum(map(len, groups))
-        out = sum(excluded[(table, c)] for c in cols)
-        mark = PARTIAL if any((table, c) in provisional for c in cols) else ""
+        out = sum(excluded[(table, c)] for c in cols if (table, c) in ps)
+        mark = PARTIAL if any((table, c) in provisional for c in cols if (table, c) in ps) else ""
         lines.append(f"| {table}: mean over the {len(groups)} groups (unweighted, as Avg.){mark} "
                      f"| {n} | {out} | {100 * ma:.1f} | {100 * mb:.1f} | {100 * d:+.1f} | "
                      f"[{100 * lo:+.1f}, {100 * hi:+.1f}] (resampled within groups) | - | - | - |")
     lines.append("\nLeft out: scenes with an ok row on one side only (not run by the other, or "
                  "an error row there); they are in no pair.")
+    unpaired = sorted(g for g in excluded if g not in ps)
+    if unpaired:  # counted in all (pooled)'s left out, and in no group row
+        lines.append("Groups with no pair at all: " + ", ".join(
+            f"{g[0]}: {g[1]} ({excluded[g]} scenes)" for g in unpaired) + ".")
     if provisional:
         lines.append(f"{PARTIAL} a run behind the group has not finished, or an error row left a "
                      "scene out that `--retry-errors` may still run: provisional, not a final "

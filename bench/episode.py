@@ -68,7 +68,7 @@ def episode_steps(env, policy, spec, init_state, perturbations=(), recorder=None
                         "instruction": spec.instruction,
                         # image noise draws: a function of the scene (variant and seed), so
                         # variants that share a seed do not share one corruption stream
-                        "frame_seed": [int(spec.scene_key, 16) % 2**63, 0x6672616D],
+                        "frame_seed": [int(spec.draw_key, 16) % 2**63, 0x6672616D],
                         # fixture poses: per episode, as upstream's draws are, and the same for
                         # a perturbed episode as for its clean twin
                         "fixture_seed": [spec.seed, zlib.crc32(spec.task_suite.encode()),

@@ -90,7 +90,10 @@ def _actor_classes(ray):
             self.policy = make_policy(name, config)
 
         def call(self, method, *args):
-            return getattr(self.policy, method)(*args)
+            try:
+                return getattr(self.policy, method)(*args)
+            except RunStopped as e:  # a BaseException would end this actor: hand it over
+                return _Stopped(e.message)
 
         def identity(self):
             from bench.worker import policy_identity
@@ -101,6 +104,13 @@ def _actor_classes(ray):
             return fingerprint()
 
     return EnvActor, PolicyActor
+
+
+class _Stopped:
+    """A RunStopped raised inside a policy actor, carried back to the env actor as a value."""
+
+    def __init__(self, message: str):
+        self.message = message
 
 
 class ActorPolicy:
@@ -118,9 +128,12 @@ class ActorPolicy:
 
     def _call(self, method, *args):
         try:
-            return self._ray.get(self._actor.call.remote(method, *args))
+            out = self._ray.get(self._actor.call.remote(method, *args))
         except self._ray.exceptions.RayActorError as e:
             raise PolicyActorLost(first_line(e)) from None
+        if isinstance(out, _Stopped):  # raised in the policy actor: stop the run from here
+            raise RunStopped(out.message)
+        return out
 
     def reset(self, episode):
         return self._call("reset", episode)

@@ -177,7 +177,7 @@ def _labels(runs: list[Run]) -> None:
             json.dumps(fl.get(f), sort_keys=True, default=str) for fl in known
             if f in fl or f not in PLUS_ONLY}) > 1]
         names: dict[str | None, str] = {}
-        plus_of: dict[str, bool | None] = {}  # name -> whether its runs are LIBERO-Plus runs
+        taken: set[tuple[str, bool | None]] = set()  # (name, whether of LIBERO-Plus runs)
         for i, (k, fl) in enumerate(sorted(groups.items(), key=lambda kv: str(kv[0]))):
             plus = None if fl is None else any(f in fl for f in PLUS_ONLY)
             if len(groups) == 1:
@@ -196,9 +196,9 @@ def _labels(runs: list[Run]) -> None:
                 name = f"{pol} ({', '.join(parts)})" if parts else pol
             # one name may cover a LIBERO suite's run and a LIBERO-Plus run (their rows fill
             # different tables and never share a scene); within one kind, names are unique
-            if name in plus_of and plus_of[name] == plus:
+            if (name, plus) in taken:
                 name = f"{name} #{i + 1}"
-            plus_of.setdefault(name, plus)
+            taken.add((name, plus))
             names[k] = name
         for run, fl in members:
             for r in run.rows:

@@ -121,9 +121,15 @@ def run(cfg: RunConfig, opts: ExecOptions) -> Summary:
     manifest["fingerprint"] = fingerprint(gl=False)
     done = rd.open(cfg.as_dict(), manifest)
     try:
-        if done and not set(done) & set(keys):
-            raise BenchError(f"none of the {len(done)} episodes in {opts.out} belong to this plan "
-                             "(written by another version of the harness?); pass a new --out")
+        stray = set(done) - set(keys)
+        if stray:  # the same options plan other episodes now: never mix the two plans' rows
+            raise BenchError(
+                f"{len(stray)} of the {len(done)} episodes in {opts.out} are not in this plan, "
+                "though the options are the same (an input file changed, such as the "
+                "--classification JSON, or another version of the harness wrote them); pass a "
+                "new --out" if stray != set(done) else
+                f"none of the {len(done)} episodes in {opts.out} belong to this plan (written by "
+                "another version of the harness?); pass a new --out")
         mine = specs[opts.shard[0]::opts.shard[1]] if opts.shard else specs
         todo = [s for s in mine if s.episode_key not in done
                 or (opts.retry_errors and done[s.episode_key]["status"] != "ok")]
@@ -317,6 +323,7 @@ class LocalExecutor:
                     return
                 w["specs"] = {s.episode_key: s for s in batch}
                 w["since"], w["n"] = time.time(), len(batch)
+                w["started"] = w["since"]  # the batch's start, for a lost episode's wall_s
                 w["inbox"].put([(s.to_dict(), self.attempts[s.episode_key]) for s in batch])
 
     def handle(self, msg) -> int:
@@ -345,6 +352,8 @@ class LocalExecutor:
             w["since"] = time.time()
         elif kind == "row":
             spec = w["specs"].pop(payload["episode_key"])
+            # the watchdog restarts for the batch's episodes still running
+            w["since"], w["n"] = time.time(), len(w["specs"])
             return self.record(spec, payload)
         return 0
 
@@ -447,7 +456,7 @@ class LocalExecutor:
             del self.workers[wid]
             self.last_loss = f"worker {wid}: {reason}"
             for spec in w["specs"].values():
-                settled += self.infra_error(spec, reason, wid, w["since"])
+                settled += self.infra_error(spec, reason, wid, w.get("started") or w["since"])
             if not w["ready"] and not w["specs"]:
                 if wid < self.n_initial:
                     raise BenchError(f"a worker died while starting ({reason}); run with "

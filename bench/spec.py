@@ -86,6 +86,16 @@ class EpisodeSpec:
         return short_hash(self.identity(with_policy=False))
 
     @property
+    def draw_key(self) -> str:
+        """What seeds the scene's random draws (image noise, a transform's sampled values): the
+        episode's place in the plan, not its prompt or the transforms' level, so the same
+        variant with another prompt source or level draws the same (common random numbers)."""
+        d = self.identity(with_policy=False)
+        for k in ("instruction", "perturbations", "fidelity"):
+            del d[k]
+        return short_hash(d)
+
+    @property
     def scene(self) -> str:
         return self.scene_file or self.bddl_file
 

@@ -27,7 +27,7 @@ MAX_SCENES = 1  # built scenes kept per worker (LRU); one LIBERO scene holds ~1.
 def spec_rng(spec: EpisodeSpec, name: str) -> np.random.Generator:
     """The generator of one perturbation in one episode: a function of the scene, never the policy."""
     return np.random.default_rng(np.random.SeedSequence(
-        [int(spec.scene_key, 16) % 2**63, zlib.crc32(name.encode())]))
+        [int(spec.draw_key, 16) % 2**63, zlib.crc32(name.encode())]))
 
 
 def rss_mb() -> float:

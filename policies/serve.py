@@ -34,7 +34,7 @@ import traceback
 
 import numpy as np
 
-from bench.errors import BenchError
+from bench.errors import BenchError, RunStopped
 from policies import codec
 from policies.base import EpisodeInfo
 from policies.wam import axisangle2quat
@@ -117,13 +117,13 @@ class Batcher:
                 if len(outs) != len(obs):
                     raise RuntimeError(f"act_batch returned {len(outs)} chunks for {len(obs)}")
                 return outs
-            except Exception as e:
+            except (Exception, RunStopped) as e:  # a relayed remote's server swapped too
                 return [e] * len(obs)
         outs = []
         for o in obs:
             try:
                 outs.append(self.policy.act(o))
-            except Exception as e:
+            except (Exception, RunStopped) as e:
                 outs.append(e)
         return outs
 
