@@ -126,6 +126,7 @@ def _ranges(text, what: str) -> set[int]:
 
 def _classification(path) -> dict[tuple[str, str], int | None]:
     import json
+import os
 
     try:
         data = json.loads(Path(path).read_text())
@@ -175,7 +176,7 @@ def select(extra: dict, tasks=None) -> list[dict]:
 
 
 def stratified_sample(vs: list[dict], n: int, seed: int = 0) -> list[dict]:
-    """A seeded subset of exactly min(n, all) variants keeping every suite x dimension cell
+    """A seeded subset of exactly n variants (n <= all) keeping every suite x dimension cell
     (>= 1 each), the rest shared out in proportion to the cells' sizes."""
     import random
 
@@ -186,7 +187,9 @@ def stratified_sample(vs: list[dict], n: int, seed: int = 0) -> list[dict]:
         raise BenchError(f"--sample {n} is smaller than the {len(cells)} suite x dimension cells; "
                          f"use --sample {len(cells)} or more")
     total = len(vs)
-    n = min(n, total)
+    if n > total:
+        raise BenchError(f"--sample {n} is more than the {total} variants the other filters "
+                         f"leave; use --sample {total} or fewer, or drop --sample for all")
     keys = sorted(cells)
     quota = {k: max(1, int(n * len(cells[k]) / total)) for k in keys}
     # Largest remainder: hand out what is left so the subset has exactly n variants.
@@ -296,7 +299,9 @@ def plan(cfg) -> list:
                 variant={"id": v["id"], "name": v["name"]}, perturbations=tuple(perts),
                 level=v.get("difficulty") or v.get("layout_level"), fidelity=fidelity,
                 difficulty=v.get("difficulty"), flags=";".join(flags), scene_file=scene))
-    specs.sort(key=lambda s: (s.scene, s.seed))  # stable: keeps upstream order within a scene
+    # by scene, so a worker reuses one for its variants; by file name, not path: shards on two
+    # machines (other venv or cache paths) must slice one plan. Stable: upstream's order within
+    specs.sort(key=lambda s: (s.task_suite, os.path.basename(s.scene), s.seed))
     return specs
 
 

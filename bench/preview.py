@@ -9,6 +9,7 @@ captioned with the realised parameters (for ``language``, the instruction).
 from __future__ import annotations
 
 import zlib
+from pathlib import Path
 
 import numpy as np
 
@@ -99,6 +100,9 @@ def render_sheet(suite: str, task: int, rows=None, cell: int = 128, seed: int = 
     t = tasks[task]
     rows = list(rows or DEFAULT_ROWS)
     init = load_init_states(t.init_states_file)
+    if not 0 <= init_state < len(init):
+        raise BenchError(f"--init-state {init_state} out of range for {suite} task {task} "
+                         f"(0..{len(init) - 1})")
     env = LiberoEnv(t.bddl_file, image_size=cell, cameras=("agentview",))
     try:
         def shot(perts):
@@ -161,13 +165,20 @@ def cmd_preview(a) -> int:
     from bench.render import setup_gl
     from bench.suites import canonical_suite
 
+    out = Path(a.out)  # checked before minutes of rendering, not after
+    if out.suffix.lower() not in (".png", ".jpg", ".jpeg"):
+        raise BenchError(f"-o {a.out}: give a .png or .jpg file name")
+    if not out.parent.is_dir():
+        raise BenchError(f"-o {a.out}: the folder {out.parent} does not exist; create it first")
+    if a.cell < 16 or a.wait_steps < 0:
+        raise BenchError("--cell must be >= 16 and --wait-steps >= 0")
     rows = [parse_perturb(p) for p in a.perturb] or None
     setup_gl()
     sheet = render_sheet(canonical_suite(a.suite), a.task, rows, cell=a.cell, seed=a.seed,
                          init_state=a.init_state, wait_steps=a.wait_steps,
                          progress=None if a.quiet else lambda s: print(s, file=sys.stderr))
     if not cv2.imwrite(a.out, sheet[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 9]):
-        raise BenchError(f"could not write {a.out!r} (use a .png or .jpg name)")
+        raise BenchError(f"could not write {a.out!r} (is the folder writable?)")
     print(f"wrote {a.out} ({sheet.shape[1]}x{sheet.shape[0]})", file=sys.stderr)
     return 0
 

@@ -54,11 +54,28 @@ def versions() -> dict:
 
 
 def atomic_write(path: Path, text: str) -> None:
-    """Write a whole file or nothing: a temp file beside it, then a rename over it."""
+    """Write a whole file or nothing: a temp file beside it, fsynced, then a rename over it and
+    an fsync of the dir (a reboot right after must not leave an empty manifest beside rows)."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
+    durable_write(tmp, text)
     os.replace(tmp, path)
+    fsync_dir(path.parent)
+
+
+def durable_write(path: Path, text: str) -> None:
+    with open(path, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def format_row(row: dict) -> str:
@@ -208,6 +225,14 @@ class RunDir:
         except OSError as e:
             raise BenchError(f"--out {self.path} cannot be created ({e.strerror}); choose another "
                              "path") from None
+        try:
+            return self._open(config, manifest_extra)
+        except OSError as e:  # a dir this user cannot write, a full disk
+            self.close()
+            raise BenchError(f"--out {self.path} cannot be written ({e.strerror}: {e.filename}); "
+                             "choose a path this user can write, or free space") from None
+
+    def _open(self, config: dict, manifest_extra: dict) -> dict[str, dict]:
         self._lock()
         if self.shard:
             n = self.shard.split("of")[1]
@@ -229,6 +254,48 @@ class RunDir:
             raise
 
     def _open_locked(self, config: dict, manifest_extra: dict) -> dict[str, dict]:
+        # read, compare and write the manifest under the dir-wide lock: two shards starting at
+        # once on a fresh dir with different options must not both write theirs
+        fd = os.open(self.path / ".manifest.lock", os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            self._check_manifest(config, manifest_extra)
+        finally:
+            os.close(fd)
+        repair_torn(self.csv_path, log=lambda m: print(m, file=sys.stderr))
+        repair_torn(self.errors_path, log=lambda m: print(m, file=sys.stderr))
+        rows = []
+        for p in sorted(self.path.glob("episodes*.csv")):
+            rows.extend(read_rows(p))
+        self._csv = open(self.csv_path, "a", newline="")
+        if self._csv.tell() == 0:
+            self._write(self._csv, ",".join(COLUMNS) + "\n")
+        self._att = open(self.errors_path, "a", newline="")
+        if self._att.tell() == 0:
+            self._write(self._att, ",".join(COLUMNS) + "\n")
+        return latest_by_key(rows)
+
+    def _alone(self) -> bool:
+        """No other run or shard holds this dir: a whole run holds .lock exclusively; a shard
+        tries to turn its shared hold into an exclusive one (and back), which fails while a
+        sibling shard holds it. Losing the shared hold in between is refused as in use."""
+        if not self.shard:
+            return True
+        fd = self._lock_fds[0]
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            alone = False
+        else:
+            alone = True
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise BenchError(f"{self.path} is in use by another run; wait for it, or give this "
+                             "run its own --out") from None
+        return alone
+
+    def _check_manifest(self, config: dict, manifest_extra: dict) -> None:
         mpath = self.path / MANIFEST
         if mpath.is_file():
             try:
@@ -236,13 +303,16 @@ class RunDir:
             except (json.JSONDecodeError, UnicodeDecodeError):
                 raise BenchError(f"{mpath} is corrupt (not JSON); move the run dir aside or "
                                  "choose another --out") from None
+            if not isinstance(old, dict) or not isinstance(old.get("config"), dict):
+                raise BenchError(f"{mpath} is not a manifest written by `bench run`; this is not "
+                                 "a run dir of this harness: choose another --out")
             old_fp, new_fp = old.get("fingerprint") or {}, manifest_extra.get("fingerprint") or {}
             shared = sorted(set(old_fp) & set(new_fp))  # a newer harness may record more keys
             fp_diff = {k: (old_fp[k], new_fp[k]) for k in shared if old_fp[k] != new_fp[k]}
             same = canonical_json(old.get("config")) == canonical_json(config)
-            if (not same or fp_diff) and not self.shard and not self._has_rows():
+            if (not same or fp_diff) and not self._has_rows() and self._alone():
                 # a start that failed before any episode (a bad policy arg, say): nothing to
-                # keep, and the whole-run lock says no one else is writing here
+                # keep, and the lock says no one else is writing here
                 print(f"note: {self.path} holds no episode yet; its manifest is replaced by this "
                       "run's", file=sys.stderr)
                 self._write_manifest(config, manifest_extra)
@@ -267,18 +337,6 @@ class RunDir:
                              "dir of this harness: choose another --out")
         else:
             self._write_manifest(config, manifest_extra)
-        repair_torn(self.csv_path, log=lambda m: print(m, file=sys.stderr))
-        repair_torn(self.errors_path, log=lambda m: print(m, file=sys.stderr))
-        rows = []
-        for p in sorted(self.path.glob("episodes*.csv")):
-            rows.extend(read_rows(p))
-        self._csv = open(self.csv_path, "a", newline="")
-        if self._csv.tell() == 0:
-            self._write(self._csv, ",".join(COLUMNS) + "\n")
-        self._att = open(self.errors_path, "a", newline="")
-        if self._att.tell() == 0:
-            self._write(self._att, ",".join(COLUMNS) + "\n")
-        return latest_by_key(rows)
 
     def _write_manifest(self, config: dict, manifest_extra: dict) -> None:
         manifest = {"config": config, "created": _now(), **manifest_extra}
@@ -302,8 +360,8 @@ class RunDir:
             fcntl.flock(fd, fcntl.LOCK_EX)
             manifest = json.loads(mpath.read_text())
             fp = manifest.setdefault("fingerprint", {})
-            if key in fp and fp[key] != value and not (first and not self.shard
-                                                        and not self._has_rows()):
+            if key in fp and fp[key] != value and not (first and not self._has_rows()
+                                                        and self._alone()):
                 raise SpecMismatch(
                     f"{who} runs in another environment than {self.path} was written in ({key}: "
                     f"run dir {fp[key]!r}, worker {value!r}); rows from different renderers must "
@@ -325,9 +383,10 @@ class RunDir:
         path = self.path / POLICY
         text = json.dumps(identity, indent=1, sort_keys=True)
         tmp = path.with_name(f".{POLICY}.tmp{os.getpid()}")
-        tmp.write_text(text)
+        durable_write(tmp, text)
         try:
             os.link(tmp, path)
+            fsync_dir(self.path)
             return  # the first identity of this run dir
         except FileExistsError:
             pass
@@ -339,7 +398,7 @@ class RunDir:
             old = None
         if old is not None and canonical_json(old) == canonical_json(identity):
             return
-        if first and not self.shard and not self._has_rows():  # nothing written under the old one
+        if first and not self._has_rows() and self._alone():  # nothing written under the old one
             atomic_write(path, text)
             return
         if old is None:
@@ -399,8 +458,13 @@ class RunDir:
                 holder = os.read(fd, 64).decode(errors="replace").strip() or "?"
                 os.close(fd)
                 self.close()
+                shards = sorted(p.name[len(".lock."):] for p in self.path.glob(".lock.shard*")
+                                if p != self._lock_path and _held(p))
+                # shards hold .lock shared and write no pid into it: name them instead
+                who = f"shards {', '.join(shards)}" if shards and not self.shard else \
+                    f"pid {holder}"
                 raise BenchError(
-                    f"{self.path} is in use by another run (pid {holder}); wait for it, or give "
+                    f"{self.path} is in use by another run ({who}); wait for it, or give "
                     "this run its own --out (or run --shard I/N shards of the same plan)") from None
             if mode == fcntl.LOCK_EX:
                 os.ftruncate(fd, 0)
@@ -409,9 +473,13 @@ class RunDir:
 
     @staticmethod
     def _write(f, text: str) -> None:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
+        try:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        except OSError as e:  # a full disk: a torn line at worst, repaired on resume
+            raise BenchError(f"cannot write {f.name} ({e.strerror}); the rows so far are kept: "
+                             "free space and rerun the same command to resume") from None
 
     def append(self, row: dict) -> None:
         self._write(self._csv, format_row(row))

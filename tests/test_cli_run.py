@@ -258,3 +258,36 @@ def test_an_empty_cuda_visible_devices_still_renders(tmp_path, monkeypatch):
     rs = rows(out)
     assert [(r["status"], r["error"], r["steps"]) for r in rs] == [("ok", "", "6")]
     assert json.loads((out / "manifest.json").read_text())["fingerprint"]["gl"]
+
+
+@pytest.mark.parametrize("args, msg", [
+    (["-o", "sheet"], "give a .png or .jpg file name"),
+    (["-o", "no_such_dir/sheet.png"], "does not exist; create it first"),
+    (["--init-state", "50"], "--init-state 50 out of range for libero_spatial task 0 (0..49)"),
+    (["--init-state", "-1"], "out of range"),
+])
+def test_preview_bad_input_is_one_line_before_any_rendering(tmp_path, args, msg):
+    args = [a.replace("no_such_dir", str(tmp_path / "no_such_dir")) for a in args]
+    if "-o" not in args:
+        args += ["-o", str(tmp_path / "s.png")]
+    p = run_bench("preview", "--suite", "libero_spatial", "--task", "0", "--quiet", *args)
+    assert p.returncode == 2, p.stderr
+    err = [ln for ln in p.stderr.splitlines() if ln.startswith("error:")]
+    assert len(err) == 1 and msg in err[0] and "Traceback" not in p.stderr
+    assert not list(tmp_path.glob("*.png"))
+
+
+def test_rows_of_episodes_outside_the_plan_are_refused_on_resume(tmp_path):
+    """The same options that now plan other episodes (an edited --classification file, say):
+    the old rows and the new ones must not mix in one run dir."""
+    out = tmp_path / "r"
+    cmd = ["run", "--policy", "random", "--suite", "libero_spatial", "--tasks", "0",
+           "--episodes-per-task", "2", "--out", str(out), *FAST]
+    run_bench(*cmd, check=True)
+    text = (out / "episodes.csv").read_text()
+    key = rows(out)[0]["episode_key"]
+    (out / "episodes.csv").write_text(text.replace(key, "0123456789abcdef"))
+    p = run_bench(*cmd)
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    assert "1 of the 2 episodes" in p.stderr and "not in this plan" in p.stderr
+    assert len(rows(out)) == 2  # nothing run, nothing rewritten

@@ -74,6 +74,9 @@ def test_sample_is_stratified_seeded_and_exact():
     assert len(cells) == 28 and min(cells.values()) >= 1
     with pytest.raises(BenchError, match="smaller than the 28"):
         lp.stratified_sample(vs, 10)
+    with pytest.raises(BenchError, match=f"more than the {len(vs)} variants"):
+        lp.stratified_sample(vs, len(vs) + 1)
+    assert len(lp.stratified_sample(vs, len(vs))) == len(vs)
     # every n from the number of cells up: exactly n (small cells beside a large one made the
     # one-per-cell floor overshoot), never more than a cell holds
     for n in (28, 29, 30, 40, 57, 100, 1000):

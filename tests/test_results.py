@@ -287,3 +287,63 @@ def test_a_large_file_is_fingerprinted_by_its_ends(tmp_path):
     data[-1] = 1  # the last MiB changes: seen
     big.write_bytes(bytes(data))
     assert file_fingerprint(str(big)) != first and file_fingerprint(str(big))["size"] == 3 << 20
+
+
+def test_a_shard_start_that_failed_does_not_block_the_corrected_shard(tmp_path, capsys):
+    """A shard that failed before any episode (a bad policy arg) left its manifest: a corrected
+    shard takes the dir over when no sibling holds it, and is refused while one does."""
+    a = RunDir(tmp_path / "r", shard="shard0of2")
+    a.open({"policy_config": {"typo": 1}}, {})
+    a.close()
+    live = RunDir(tmp_path / "r", shard="shard1of2")
+    live.open({"policy_config": {"typo": 1}}, {})  # a sibling still running the old options
+    with pytest.raises(SpecMismatch, match="differs in: policy_config"):
+        RunDir(tmp_path / "r", shard="shard0of2").open({"policy_config": {}}, {})
+    live.close()
+    b = RunDir(tmp_path / "r", shard="shard0of2")
+    assert b.open({"policy_config": {}}, {}) == {}
+    assert "holds no episode yet" in capsys.readouterr().err
+    b.append(make_row(0))
+    c = RunDir(tmp_path / "r", shard="shard1of2")  # the sibling's own lock is still free
+    c.open({"policy_config": {}}, {})
+    c.close()
+    b.close()
+    assert json.loads((tmp_path / "r" / "manifest.json").read_text())["config"] == {
+        "policy_config": {}}
+
+
+def test_a_json_file_that_is_not_a_manifest_is_refused_not_replaced(tmp_path):
+    d = tmp_path / "d"
+    d.mkdir()
+    for text in ("[]", '{"name": "someone else\'s"}'):
+        (d / "manifest.json").write_text(text)
+        with pytest.raises(BenchError, match="not a manifest written by `bench run`"):
+            RunDir(d).open({"a": 1}, {})
+        assert (d / "manifest.json").read_text() == text
+
+
+def test_an_out_that_cannot_be_written_is_one_line(tmp_path):
+    """An OSError opening the run dir (here its lock is a folder, as a foreign dir might have)
+    or writing a row (a full disk: /dev/full) is one line that says what to do."""
+    d = tmp_path / "d"
+    (d / ".lock").mkdir(parents=True)
+    with pytest.raises(BenchError, match=r"cannot be written \(Is a directory: .*\.lock\)"):
+        RunDir(d).open({"a": 1}, {})
+    rd = RunDir(tmp_path / "r")
+    rd.open({"a": 1}, {})
+    good, rd._csv = rd._csv, open("/dev/full", "a")
+    with pytest.raises(BenchError, match="No space left on device.*rerun the same command"):
+        rd.append(make_row(0))
+    full, rd._csv = rd._csv, good
+    with pytest.raises(OSError):  # its buffer still holds the row that did not fit
+        full.close()
+    rd.close()
+
+
+def test_a_whole_run_blocked_by_shards_names_them(tmp_path):
+    s = RunDir(tmp_path / "r", shard="shard1of2")
+    s.open({"a": 1}, {})
+    (tmp_path / "r" / ".lock").write_text("999999")  # a stale pid of an earlier whole run
+    with pytest.raises(BenchError, match=r"in use by another run \(shards shard1of2\)"):
+        RunDir(tmp_path / "r").open({"a": 1}, {})
+    s.close()
