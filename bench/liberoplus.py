@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import ast
 import importlib.util
+import os
 import re
 from functools import lru_cache
 from pathlib import Path
@@ -126,7 +127,6 @@ def _ranges(text, what: str) -> set[int]:
 
 def _classification(path) -> dict[tuple[str, str], int | None]:
     import json
-import os
 
     try:
         data = json.loads(Path(path).read_text())
