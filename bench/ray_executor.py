@@ -70,17 +70,18 @@ def _actor_classes(ray):
             return p.identity() if isinstance(p, ActorPolicy) else policy_identity(p)
 
         def run_batch(self, items):
+            """A generator: Ray streams each row to the driver as its episode ends, so an
+            actor lost later in the batch costs only the episodes still running."""
             from bench.spec import EpisodeSpec
 
             self.worker.slots = max(self.worker.slots, len(items))
-            done = []  # the batch's episodes that ended before a policy actor was lost
             try:
-                return self.worker.run_batch([(EpisodeSpec.from_dict(d), a) for d, a in items],
-                                             emit=done.append)
+                yield from self.worker.iter_batch(
+                    [(EpisodeSpec.from_dict(d), a) for d, a in items])
             except PolicyActorLost as e:  # the driver restarts the policy actor and this one
-                return {"policy_actor_lost": str(e), "rows": done}
+                yield {"policy_actor_lost": str(e)}
             except RunStopped as e:  # every later episode would fail the same way
-                return {"run_stopped": str(e), "rows": done}
+                yield {"run_stopped": str(e)}
 
     @ray.remote
     class PolicyActor:
@@ -195,7 +196,7 @@ class RayExecutor(LocalExecutor):
                 self.admit(*self.start_actor(i), mine)
             while remaining:
                 for wid in list(self.actors):
-                    if wid not in {v[0] for v in self.inflight.values()}:
+                    if wid not in {v["wid"] for v in self.inflight.values()}:
                         self.dispatch(wid)
                 if not self.inflight and not self.pending:
                     break
@@ -204,8 +205,9 @@ class RayExecutor(LocalExecutor):
                 else:  # every worker lost, replacements starting
                     ready = []
                     time.sleep(0.5)
-                for ref in ready:
-                    remaining -= self.collect(ref, mine)
+                for gen in ready:
+                    if gen in self.inflight:
+                        remaining -= self.collect(gen, mine)
                 remaining -= self.watchdog(mine)
                 self.check_pending(mine)
                 if remaining and not self.actors and not self.pending:
@@ -324,31 +326,45 @@ class RayExecutor(LocalExecutor):
     def dispatch(self, wid: int) -> None:
         batch = self.take_batch(self._state[wid])
         if batch:
-            ref = self.actors[wid].run_batch.remote(
+            gen = self.actors[wid].run_batch.options(num_returns="streaming").remote(
                 [(s.to_dict(), self.attempts[s.episode_key]) for s in batch])
-            self.inflight[ref] = (wid, batch, time.time())
+            now = time.time()
+            # left: the episodes still running; the watchdog restarts as each row comes in
+            self.inflight[gen] = {"wid": wid, "left": {s.episode_key: s for s in batch},
+                                  "started": now, "since": now}
 
     def next_spec(self, w):  # LocalExecutor.next_spec looks at self.workers for busy scenes
         self.workers = {i: st for i, st in self._state.items() if st is not w}
         return super().next_spec(w)
 
-    def collect(self, ref, mine) -> int:
-        wid, batch, t0 = self.inflight.pop(ref)
+    def collect(self, gen, mine) -> int:
+        """Take the next row a batch has streamed back (or how it ended)."""
+        st = self.inflight[gen]
+        wid, left = st["wid"], st["left"]
         try:
-            rows = self.ray.get(ref)
+            item = self.ray.get(next(gen))
+        except StopIteration:  # the generator ended with episodes unanswered: never expected
+            del self.inflight[gen]
+            return self.lost(wid, list(left.values()), st["started"],
+                             "worker: Ray actor returned early", mine)
         except Exception as e:  # the actor died (segfault, OOM, node loss)
-            return self.lost(wid, batch, t0, f"worker: Ray actor died ({type(e).__name__})", mine)
-        if isinstance(rows, dict):  # the batch was cut short: keep the episodes that ended
-            by_key = {s.episode_key: s for s in batch}
-            settled = sum(self.record(by_key.pop(row["episode_key"]), row)
-                          for row in rows["rows"])
-            if "run_stopped" in rows:
-                self.ray.kill(self.actors.pop(wid))
-                raise BenchError(rows["run_stopped"])
-            settled += self.restart_policy_actor(wid, rows["policy_actor_lost"], mine)
-            return settled + self.lost(wid, list(by_key.values()), t0, "worker: Ray policy "
-                                       f"actor died ({rows['policy_actor_lost']})", mine)
-        return sum(self.record(spec, row) for spec, row in zip(batch, rows))
+            del self.inflight[gen]
+            return self.lost(wid, list(left.values()), st["started"],
+                             f"worker: Ray actor died ({type(e).__name__})", mine)
+        if "run_stopped" in item:
+            del self.inflight[gen]
+            self.ray.kill(self.actors.pop(wid))
+            raise BenchError(item["run_stopped"])
+        if "policy_actor_lost" in item:
+            del self.inflight[gen]
+            settled = self.restart_policy_actor(wid, item["policy_actor_lost"], mine)
+            return settled + self.lost(wid, list(left.values()), st["started"], "worker: Ray "
+                                       f"policy actor died ({item['policy_actor_lost']})", mine)
+        spec = left.pop(item["episode_key"])
+        st["since"] = time.time()
+        if not left:  # the batch is in: the actor takes the next one
+            del self.inflight[gen]
+        return self.record(spec, item)
 
     def restart_policy_actor(self, wid: int, why: str, mine: dict) -> int:
         """The policy actor env actor ``wid`` calls is gone: start a new one in its slot, once
@@ -363,7 +379,7 @@ class RayExecutor(LocalExecutor):
         self.policy_actors[k] = self.new_policy_actor()
         self.pol_gen[k] += 1
         print(f"warning: Ray policy actor {k} died ({why}); starting a new one", file=sys.stderr)
-        busy = {v[0] for v in self.inflight.values()}
+        busy = {v["wid"] for v in self.inflight.values()}
         settled = 0
         for other in [w for w in self.actors if w != wid and w not in busy
                       and self.pol_of[w] % len(self.policy_actors) == k]:
@@ -373,10 +389,12 @@ class RayExecutor(LocalExecutor):
 
     def watchdog(self, mine) -> int:
         settled = 0
-        for ref, (wid, batch, t0) in list(self.inflight.items()):
-            if time.time() - t0 > self.deadline(len(batch)):
-                del self.inflight[ref]
-                settled += self.lost(wid, batch, t0, self.timeout_reason(len(batch)), mine)
+        for gen, st in list(self.inflight.items()):
+            n = len(st["left"])
+            if time.time() - st["since"] > self.deadline(n):
+                del self.inflight[gen]
+                settled += self.lost(st["wid"], list(st["left"].values()), st["started"],
+                                     self.timeout_reason(n), mine)
         return settled
 
     def lost(self, wid, batch, t0, reason, mine) -> int:

@@ -223,23 +223,32 @@ class Worker:
         return self.run_batch([(spec, attempt)])[0]
 
     def run_batch(self, items: list, emit=None) -> list[dict]:
-        """K episodes in lockstep: one policy call per round for every env that needs a chunk.
-        ``emit(row)`` is called as each episode ends, so that a crash later in the batch loses
-        only the episodes still running."""
+        """K episodes in lockstep (``iter_batch``); ``emit(row)`` is called as each episode
+        ends, so that a crash later in the batch loses only the episodes still running.
+        Returns the rows in the order of ``items``."""
+        rows = {}
+        for row in self.iter_batch(items):
+            rows[row["episode_key"]] = row
+            if emit is not None:
+                emit(row)
+        return [rows[spec.episode_key] for spec, _ in items]
+
+    def iter_batch(self, items: list):
+        """K episodes in lockstep: one policy call per round for every env that needs a chunk;
+        yields each episode's row as it ends."""
         from bench.episode import _phase
 
-        emitted: set[int] = set()
+        states, emitted = [], set()
 
-        def flush():
+        def ended():
             for i, st in enumerate(states):
-                if st["done"] and i not in emitted and emit is not None:
+                if st["done"] and i not in emitted:
                     emitted.add(i)
-                    emit(st["row"])
+                    yield st["row"]
 
-        states = []
         for slot, (spec, attempt) in enumerate(items):
             states.append(self.start(spec, attempt, slot))
-            flush()
+            yield from ended()
         while True:
             pending = [st for st in states if st["obs"] is not None]
             if not pending:
@@ -268,12 +277,11 @@ class Worker:
             except EpisodeError as e:
                 for st in pending:
                     self.fail(st, e)
-                flush()
+                yield from ended()
                 continue
             for st, chunk in zip(pending, chunks):
                 self.advance(st, chunk)
-            flush()
-        return [st["row"] for st in states]
+            yield from ended()
 
     def close(self):
         for env in self.envs.values():

@@ -171,6 +171,25 @@ def test_a_lost_policy_actor_is_restarted_and_its_episode_retried(tmp_path, ray_
     assert len(att) == 1 and att[0]["error"].startswith("worker: Ray policy actor died")
 
 
+def test_a_batch_streams_its_rows_so_a_lost_actor_costs_only_the_running(tmp_path, ray_cluster):
+    """--envs-per-worker 2 on Ray: init state 1 ends at its first query (a counted failure);
+    the env actor then dies while init state 0 goes on alone. The ended episode's row came back
+    as it ended, so only init state 0 is lost and retried."""
+    out = tmp_path / "r"
+    p = run_bench("run", "--policy", "tests.faulty:BatchFaultsPolicy", "--policy-arg",
+                  f"marker_dir={tmp_path}", "--policy-arg", "mode=nan_then_crash", "--suite",
+                  "libero_goal", "--tasks", "2", "--episodes-per-task", "2", *FAST,
+                  "--envs-per-worker", "2", "--out", str(out), "--executor", "ray",
+                  "--ray-address", ray_cluster, timeout=600)
+    assert p.returncode == 0, p.stderr
+    rs = {r["init_state"]: r for r in rows(out)}
+    assert rs["1"]["attempt"] == "1" and rs["1"]["error"].startswith("invalid_action")
+    assert rs["0"]["attempt"] == "2" and rs["0"]["status"] == "ok"
+    att = list(csv.DictReader(open(out / "attempts.csv")))
+    assert [a["init_state"] for a in att] == ["0"]
+    assert att[0]["error"].startswith("worker: Ray actor died")
+
+
 def test_a_replacement_that_cannot_start_leaves_the_sweep_to_the_others(tmp_path, ray_cluster):
     """A node lost mid-sweep must not end a 20,000-episode sweep: the env actor that died is
     replaced, its episode is retried; here the replacement cannot start, is given up with a
