@@ -269,6 +269,11 @@ def cmd_list(a) -> int:
     from perturbations import PERTURBATIONS
     from policies import POLICIES
 
+    plan_opts = [f"--{k.replace('_', '-')}" for k in ("tasks", *PLUS_OPTIONS)
+                 if getattr(a, k, None) not in (None, PLUS_DEFAULTS.get(k))]
+    if plan_opts and not a.suite:  # they choose a plan's episodes: without a suite, nothing
+        raise BenchError(f"{', '.join(plan_opts)} select a suite's episodes: add --suite NAME "
+                         "(bench list --suite libero_plus ...)")
     if a.policies or not (a.suite or a.perturbations):
         print("policies:")
         for n in POLICIES.names():

@@ -55,6 +55,10 @@ def test_bench_list_counts_the_sweep_and_refuses_options_of_other_suites():
     p = run_bench("list", "--suite", "libero_spatial", "--dimensions", "camera")
     assert p.returncode == 2 and "--dimensions applies to --suite libero_plus" in p.stderr
     assert "Traceback" not in p.stderr
+    p = run_bench("list", "--tasks", "0-2", "--dimensions", "camera")  # no suite: no plan
+    assert p.returncode == 2 and "Traceback" not in p.stderr and p.stdout == ""
+    assert "--tasks, --dimensions select a suite's episodes: add --suite NAME" in p.stderr
+    assert run_bench("list", "--policies", check=True).stdout.startswith("policies:")
 
 
 def test_every_variant_has_a_base_libero_task():
