@@ -324,9 +324,18 @@ class RayExecutor(LocalExecutor):
                       f"{len(self.actors)} workers", file=sys.stderr)
 
     def dispatch(self, wid: int) -> None:
+        if self.policy_actors:  # it was busy when its policy actor was restarted: the handle
+            k = self.pol_of[wid] % len(self.policy_actors)  # it holds is dead, replace it first
+            if self.gen_of.get(wid) != self.pol_gen[k]:
+                self.lost(wid, [], time.time(), "worker: its Ray policy actor was restarted",
+                          None)
+                return
         batch = self.take_batch(self._state[wid])
         if batch:
-            gen = self.actors[wid].run_batch.options(num_returns="streaming").remote(
+            # backpressure 1: the actor goes on only once the driver holds its last row, so an
+            # actor that dies right after an episode ends cannot take that row with it
+            gen = self.actors[wid].run_batch.options(
+                num_returns="streaming", _generator_backpressure_num_objects=1).remote(
                 [(s.to_dict(), self.attempts[s.episode_key]) for s in batch])
             now = time.time()
             # left: the episodes still running; the watchdog restarts as each row comes in

@@ -53,14 +53,20 @@ def versions() -> dict:
     return out
 
 
-def atomic_write(path: Path, text: str) -> None:
-    """Write a whole file or nothing: a temp file beside it, fsynced, then a rename over it and
-    an fsync of the dir (a reboot right after must not leave an empty manifest beside rows)."""
+def atomic_write(path: Path, text: str, durable: bool = False) -> None:
+    """Write a whole file or nothing: a temp file beside it, then a rename over it. With
+    ``durable`` (a run dir's manifest) the temp file and the dir are fsynced too, so a reboot
+    right after cannot leave an empty manifest beside rows; a cache file, which is rebuilt when
+    it is missing, is spared the fsyncs (thousands per LIBERO-Plus plan)."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    durable_write(tmp, text)
+    if durable:
+        durable_write(tmp, text)
+    else:
+        tmp.write_text(text)
     os.replace(tmp, path)
-    fsync_dir(path.parent)
+    if durable:
+        fsync_dir(path.parent)
 
 
 def durable_write(path: Path, text: str) -> None:
@@ -341,7 +347,7 @@ class RunDir:
     def _write_manifest(self, config: dict, manifest_extra: dict) -> None:
         manifest = {"config": config, "created": _now(), **manifest_extra}
         atomic_write(self.path / MANIFEST, json.dumps(manifest, indent=2, sort_keys=True,
-                                                      default=str))
+                                                      default=str), durable=True)
 
     def check_fingerprint_key(self, key: str, value, who: str) -> None:
         """A fingerprint entry known only once a worker runs (the GL implementation it renders
@@ -368,7 +374,8 @@ class RunDir:
                     "not mix: give every node the same GL driver, or pass a new --out")
             if fp.get(key, object()) != value:
                 fp[key] = value
-                atomic_write(mpath, json.dumps(manifest, indent=2, sort_keys=True, default=str))
+                atomic_write(mpath, json.dumps(manifest, indent=2, sort_keys=True, default=str),
+                             durable=True)
         finally:
             os.close(fd)
 
@@ -399,7 +406,7 @@ class RunDir:
         if old is not None and canonical_json(old) == canonical_json(identity):
             return
         if first and not self._has_rows() and self._alone():  # nothing written under the old one
-            atomic_write(path, text)
+            atomic_write(path, text, durable=True)
             return
         if old is None:
             raise BenchError(f"{path} is corrupt (not JSON) and {self.path} holds rows: the "
@@ -491,7 +498,10 @@ class RunDir:
     def close(self) -> None:
         for f in (getattr(self, "_csv", None), getattr(self, "_att", None)):
             if f:
-                f.close()
+                try:
+                    f.close()
+                except OSError:  # a full disk: the row that did not fit was reported already
+                    pass
         for fd in getattr(self, "_lock_fds", []):
             os.close(fd)
         self._lock_fds = []

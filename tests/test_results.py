@@ -331,13 +331,12 @@ def test_an_out_that_cannot_be_written_is_one_line(tmp_path):
         RunDir(d).open({"a": 1}, {})
     rd = RunDir(tmp_path / "r")
     rd.open({"a": 1}, {})
-    good, rd._csv = rd._csv, open("/dev/full", "a")
+    rd._csv.close()
+    rd._csv = open("/dev/full", "a")
     with pytest.raises(BenchError, match="No space left on device.*rerun the same command"):
         rd.append(make_row(0))
-    full, rd._csv = rd._csv, good
-    with pytest.raises(OSError):  # its buffer still holds the row that did not fit
-        full.close()
-    rd.close()
+    rd.close()  # its buffer still holds the row that did not fit: no second error
+    assert rd._lock_fds == []
 
 
 def test_a_whole_run_blocked_by_shards_names_them(tmp_path):
