@@ -12,6 +12,7 @@ Guarantees:
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import datetime
 import fcntl
@@ -260,14 +261,10 @@ class RunDir:
             raise
 
     def _open_locked(self, config: dict, manifest_extra: dict) -> dict[str, dict]:
-        # read, compare and write the manifest under the dir-wide lock: two shards starting at
-        # once on a fresh dir with different options must not both write theirs
-        fd = os.open(self.path / ".manifest.lock", os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX)
+        # two shards starting at once on a fresh dir with different options must not both
+        # write their manifest
+        with self._manifest_lock():
             self._check_manifest(config, manifest_extra)
-        finally:
-            os.close(fd)
         repair_torn(self.csv_path, log=lambda m: print(m, file=sys.stderr))
         repair_torn(self.errors_path, log=lambda m: print(m, file=sys.stderr))
         rows = []
@@ -280,6 +277,16 @@ class RunDir:
         if self._att.tell() == 0:
             self._write(self._att, ",".join(COLUMNS) + "\n")
         return latest_by_key(rows)
+
+    @contextlib.contextmanager
+    def _manifest_lock(self):
+        """The dir-wide lock under which the manifest is read, compared and written."""
+        fd = os.open(self.path / ".manifest.lock", os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            yield
+        finally:
+            os.close(fd)
 
     def _alone(self) -> bool:
         """No other run or shard holds this dir: a whole run holds .lock exclusively; a shard
@@ -359,11 +366,9 @@ class RunDir:
         first = key not in self._keys_checked
         self._keys_checked.add(key)
         mpath = self.path / MANIFEST
-        # read, compare and write under one dir-wide lock: two shards starting at once on
-        # clusters with different GL drivers must not both record theirs
-        fd = os.open(self.path / ".manifest.lock", os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX)
+        # two shards starting at once on clusters with different GL drivers must not both
+        # record theirs
+        with self._manifest_lock():
             manifest = json.loads(mpath.read_text())
             fp = manifest.setdefault("fingerprint", {})
             if key in fp and fp[key] != value and not (first and not self._has_rows()
@@ -376,8 +381,6 @@ class RunDir:
                 fp[key] = value
                 atomic_write(mpath, json.dumps(manifest, indent=2, sort_keys=True, default=str),
                              durable=True)
-        finally:
-            os.close(fd)
 
     def check_policy(self, identity: dict) -> None:
         """Keep the first worker's policy identity in policy.json; refuse another one, so a

@@ -222,20 +222,15 @@ class Worker:
     def run(self, spec: EpisodeSpec, attempt: int = 1) -> dict:
         return self.run_batch([(spec, attempt)])[0]
 
-    def run_batch(self, items: list, emit=None) -> list[dict]:
-        """K episodes in lockstep (``iter_batch``); ``emit(row)`` is called as each episode
-        ends, so that a crash later in the batch loses only the episodes still running.
-        Returns the rows in the order of ``items``."""
-        rows = {}
-        for row in self.iter_batch(items):
-            rows[row["episode_key"]] = row
-            if emit is not None:
-                emit(row)
+    def run_batch(self, items: list) -> list[dict]:
+        """K episodes in lockstep (``iter_batch``); the rows in the order of ``items``."""
+        rows = {row["episode_key"]: row for row in self.iter_batch(items)}
         return [rows[spec.episode_key] for spec, _ in items]
 
     def iter_batch(self, items: list):
         """K episodes in lockstep: one policy call per round for every env that needs a chunk;
-        yields each episode's row as it ends."""
+        yields each episode's row as it ends, so that a crash later in the batch loses only the
+        episodes still running."""
         from bench.episode import _phase
 
         states, emitted = [], set()
@@ -367,7 +362,8 @@ def worker_main(wid: int, args: dict, inbox, outbox) -> None:
         worker.slots = max(worker.slots, len(items))
         outbox.send(("start", wid, [s.episode_key for s, _ in items]))
         try:
-            worker.run_batch(items, emit=lambda row: outbox.send(("row", wid, row)))
+            for row in worker.iter_batch(items):
+                outbox.send(("row", wid, row))
         except RunStopped as e:  # the rows sent so far stand; the run stops
             outbox.send(("stop", wid, e.message))
             break
