@@ -76,8 +76,21 @@ class CrashThenUnloadablePolicy(CrashOncePolicy):
 
     def __init__(self, marker_dir: str, bad_init: int = 0, **config):
         if any(Path(marker_dir).glob(f"{self.name}-*")):
+            (Path(marker_dir) / "refused").write_text("1")
             raise RuntimeError("injected: the policy cannot be loaded any more")
         super().__init__(marker_dir, bad_init, **config)
+
+    def act(self, obs):
+        # a surviving worker holds its episode until the replacement has failed (and 2 s more
+        # for the driver to see it), so the sweep cannot end before the driver gives it up
+        crashed = any(self.marker_dir.glob(f"{self.name}-*"))
+        if crashed and not getattr(self, "_waited", False):
+            self._waited = True
+            t0 = time.time()
+            while not (self.marker_dir / "refused").exists() and time.time() - t0 < 120:
+                time.sleep(0.1)
+            time.sleep(2)
+        return super().act(obs)
 
 
 class SlowToLoadPolicy(RandomPolicy):
