@@ -265,8 +265,13 @@ class RunDir:
         # write their manifest
         with self._manifest_lock():
             self._check_manifest(config, manifest_extra)
-        repair_torn(self.csv_path, log=lambda m: print(m, file=sys.stderr))
-        repair_torn(self.errors_path, log=lambda m: print(m, file=sys.stderr))
+        # a whole run holds the dir alone, so it also repairs the files of shards that died
+        # mid-write (their torn episode is in its plan and runs again); a shard repairs its own
+        mine = [self.csv_path, self.errors_path] if self.shard else sorted(
+            {self.csv_path, self.errors_path, *self.path.glob("episodes.shard*of*.csv"),
+             *self.path.glob("attempts.shard*of*.csv")})
+        for p in mine:
+            repair_torn(p, log=lambda m: print(m, file=sys.stderr))
         rows = []
         for p in sorted(self.path.glob("episodes*.csv")):
             rows.extend(read_rows(p))

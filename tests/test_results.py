@@ -346,3 +346,22 @@ def test_a_whole_run_blocked_by_shards_names_them(tmp_path):
     with pytest.raises(BenchError, match=r"in use by another run \(shards shard1of2\)"):
         RunDir(tmp_path / "r").open({"a": 1}, {})
     s.close()
+
+
+def test_a_whole_run_repairs_a_dead_shards_torn_line(tmp_path, capsys):
+    """A shard killed mid-write leaves a torn line; a whole run over the dir (it holds the dir
+    alone) moves it aside with a warning, as for its own file, instead of dropping it unseen."""
+    sh = RunDir(tmp_path / "r", shard="shard1of2")
+    sh.open({"a": 1}, {})
+    sh.append(make_row(0))
+    sh.append(make_row(1))
+    sh.close()
+    p = tmp_path / "r" / "episodes.shard1of2.csv"
+    p.write_bytes(p.read_bytes()[:-7])
+    capsys.readouterr()
+    rd = RunDir(tmp_path / "r")
+    assert set(rd.open({"a": 1}, {})) == {"key0"}
+    rd.close()
+    assert "episodes.shard1of2.csv ended in a torn line" in capsys.readouterr().err
+    assert (tmp_path / "r" / "episodes.shard1of2.csv.torn").read_bytes().startswith(b"key1")
+    assert p.read_bytes().endswith(b"\n")
