@@ -21,6 +21,7 @@ import json
 import os
 import platform
 import sys
+import time
 from importlib import metadata
 from pathlib import Path
 
@@ -191,6 +192,26 @@ def latest_by_key(rows: list[dict]) -> dict[str, dict]:
     return out
 
 
+def _flock_nb(fd: int, mode: int) -> bool:
+    try:
+        fcntl.flock(fd, mode | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return False
+    return True
+
+
+def _flock_shared(fd: int, patience_s: float = 2.0) -> bool:
+    """A shard's shared hold on .lock. A sibling shard holds it exclusively for an instant while
+    it checks that it is alone (``RunDir._alone``); that must not read as "in use", so a blocked
+    attempt is retried for ``patience_s``. A whole run holds it for good and is still refused."""
+    end = time.monotonic() + patience_s
+    while not _flock_nb(fd, fcntl.LOCK_SH):
+        if time.monotonic() > end:
+            return False
+        time.sleep(0.02)
+    return True
+
+
 def _held(path: Path) -> bool:
     """Whether another process holds a lock on ``path`` now."""
     try:
@@ -306,9 +327,7 @@ class RunDir:
             alone = False
         else:
             alone = True
-        try:
-            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
-        except BlockingIOError:
+        if not _flock_shared(fd):
             raise BenchError(f"{self.path} is in use by another run; wait for it, or give this "
                              "run its own --out") from None
         return alone
@@ -467,9 +486,7 @@ class RunDir:
             locks.append((self._lock_path, fcntl.LOCK_EX))
         for path, mode in locks:
             fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-            try:
-                fcntl.flock(fd, mode | fcntl.LOCK_NB)
-            except BlockingIOError:
+            if not (_flock_shared(fd) if mode == fcntl.LOCK_SH else _flock_nb(fd, mode)):
                 holder = os.read(fd, 64).decode(errors="replace").strip() or "?"
                 os.close(fd)
                 self.close()

@@ -365,3 +365,27 @@ def test_a_whole_run_repairs_a_dead_shards_torn_line(tmp_path, capsys):
     assert "episodes.shard1of2.csv ended in a torn line" in capsys.readouterr().err
     assert (tmp_path / "r" / "episodes.shard1of2.csv.torn").read_bytes().startswith(b"key1")
     assert p.read_bytes().endswith(b"\n")
+
+
+def test_a_siblings_instant_alone_check_is_not_in_use(tmp_path):
+    """A shard checking that it is alone holds .lock exclusively for an instant; a sibling
+    opening at that instant waits it out instead of being refused as "in use"."""
+    import fcntl
+    import os
+    import threading
+
+    a = RunDir(tmp_path / "r", shard="shard0of2")
+    a.open({"a": 1}, {})
+    fd = a._lock_fds[0]
+    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as RunDir._alone does, held longer
+    threading.Timer(0.3, lambda: fcntl.flock(fd, fcntl.LOCK_SH)).start()
+    b = RunDir(tmp_path / "r", shard="shard1of2")
+    b.open({"a": 1}, {})
+    b.close()
+    a.close()
+    whole = RunDir(tmp_path / "r")  # a whole run's hold is for good: still refused
+    whole.open({"a": 1}, {})
+    with pytest.raises(BenchError, match="in use by another run"):
+        RunDir(tmp_path / "r", shard="shard1of2").open({"a": 1}, {})
+    whole.close()
+    assert os.path.exists(tmp_path / "r" / "manifest.json")
