@@ -53,7 +53,7 @@ def _actor_classes(ray):
             from bench.render import setup_gl
             from bench.worker import Worker
 
-            setup_gl()
+            setup_gl(slot=wid)
             policy = ActorPolicy(policy_actor, args["policy"]) if policy_actor else None
             self.worker = Worker(args["policy"], args["policy_config"], args["protocol"],
                                  args.get("video_dir"), args.get("hard_reset", False),
@@ -159,6 +159,8 @@ class ActorPolicy:
 
 class RayExecutor(LocalExecutor):
     """Reuses the local executor's grouping, retries and single writer; actors replace processes."""
+
+    spreads_gpus = False
 
     def run(self, todo) -> None:
         try:

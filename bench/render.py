@@ -31,31 +31,72 @@ def _probe(backend: str) -> bool:
     return proc.returncode == 0
 
 
-def setup_gl() -> str:
-    """Choose the GL backend for this process and its children; return its name."""
+def setup_gl(slot: int | None = None) -> str:
+    """Choose the GL backend for this process and its children; return its name. ``slot``: the
+    worker number, in a worker (see ``_egl_device``)."""
     chosen = os.environ.get("MUJOCO_GL")
     if chosen:
         os.environ.setdefault("PYOPENGL_PLATFORM", chosen if chosen != "glfw" else "")
-        _egl_device(chosen)
+        _egl_device(chosen, slot)
         return chosen
     for backend in _BACKENDS:
         if _probe(backend):
             os.environ["MUJOCO_GL"] = backend
             os.environ["PYOPENGL_PLATFORM"] = backend
-            _egl_device(backend)
+            _egl_device(backend, slot)
             return backend
     raise DependencyNotInstalled(HINT)
 
 
-def _egl_device(backend: str) -> None:
+NVIDIA_PROC = "/proc/driver/nvidia/gpus"
+
+
+def gpu_ids(environ=None, proc: str | None = None) -> list[str]:
+    """The GPUs this process may use, as CUDA_VISIBLE_DEVICES entries: that variable's where it
+    is set (empty: none), else one per GPU the NVIDIA driver lists. [] on a machine without."""
+    environ = os.environ if environ is None else environ
+    cvd = environ.get("CUDA_VISIBLE_DEVICES")
+    if cvd is not None:
+        ids = [d.strip() for d in cvd.split(",") if d.strip()]
+        return [] if not ids or ids[0].startswith("-") else ids
+    try:
+        return [str(i) for i in range(len(os.listdir(proc or NVIDIA_PROC)))]
+    except OSError:
+        return []
+
+
+def spread_gpus(pool: list[str], environ=None, device: str = "") -> tuple[list[str], str]:
+    """The GPUs that local workers are spread over (worker i sees one GPU, as both its CUDA
+    device 0 and its EGL device), and why not where they are not: [] with a reason."""
+    environ = os.environ if environ is None else environ
+    if len(pool) < 2:
+        return [], ""
+    if environ.get("MUJOCO_EGL_DEVICE_ID"):
+        return [], "MUJOCO_EGL_DEVICE_ID is set"
+    if ":" in (device or ""):
+        return [], f"--device {device} names one GPU"
+    if not all(d.isdigit() for d in pool):
+        return [], "CUDA_VISIBLE_DEVICES names GPUs by UUID, not by index"
+    return pool, ""
+
+
+def least_loaded(pool: list[str], taken: list[str]) -> str:
+    """The GPU of ``pool`` that the fewest live workers use (the first of the ties)."""
+    return min(pool, key=lambda g: (taken.count(g), pool.index(g)))
+
+
+def _egl_device(backend: str, slot: int | None = None) -> None:
     """robosuite picks its EGL device from CUDA_VISIBLE_DEVICES and fails on an empty one
     (``int('')``): the value Ray gives every actor that holds no GPU on a GPU node, and a
     common way to hide GPUs from torch. Rendering then does not depend on CUDA: name EGL
     device 0 (the first GPU, or Mesa's software device) instead, which leaves torch's view of
-    the GPUs as it was. An explicit MUJOCO_EGL_DEVICE_ID wins."""
+    the GPUs as it was. Worker ``slot`` of several takes device slot mod (the node's GPUs), so
+    a node's Ray env actors do not all render on its first GPU. An explicit
+    MUJOCO_EGL_DEVICE_ID wins."""
     if backend == "egl" and os.environ.get("CUDA_VISIBLE_DEVICES") == "" \
             and not os.environ.get("MUJOCO_EGL_DEVICE_ID"):
-        os.environ["MUJOCO_EGL_DEVICE_ID"] = "0"
+        n = len(gpu_ids({}))
+        os.environ["MUJOCO_EGL_DEVICE_ID"] = str(slot % n if slot is not None and n else 0)
 
 
 _GL_INFO: list = []

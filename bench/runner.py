@@ -169,6 +169,7 @@ START_TIMEOUT_S = int(_t) if _t.isdigit() and int(_t) > 0 else 600
 
 
 class LocalExecutor:
+    spreads_gpus = True  # over this machine's GPUs (Ray places its actors itself)
     def __init__(self, cfg: RunConfig, opts: ExecOptions, rd: RunDir, summary: Summary,
                  backend: str):
         self.cfg, self.opts, self.rd, self.summary = cfg, opts, rd, summary
@@ -184,6 +185,20 @@ class LocalExecutor:
             # Mesa's CPU renderer (llvmpipe) starts a thread per core in every process; with
             # several workers they only contend, so each renders on one thread.
             self.args["env"]["LP_NUM_THREADS"] = "1"
+        self.gpus: list[str] = []
+        if opts.workers > 1 and self.spreads_gpus:
+            from bench.render import gpu_ids, spread_gpus
+
+            pool = gpu_ids()
+            self.gpus, why = spread_gpus(pool, device=str(cfg.policy_config.get("device", "")))
+            if self.gpus:
+                # as Ray gives each GPU actor its own: every worker loads its model and renders
+                # on one GPU, instead of all of them on the first
+                print(f"note: {opts.workers} workers spread over GPUs {','.join(self.gpus)} "
+                      "(each sees its GPU as cuda:0 and renders on it)", file=sys.stderr)
+            elif why:
+                print(f"note: the {opts.workers} workers share the GPUs as they are ({why})",
+                      file=sys.stderr)
         self.workers: dict[int, dict] = {}
         self.next_wid = 0
         self.attempts: collections.Counter = collections.Counter()
@@ -212,13 +227,19 @@ class LocalExecutor:
         # reads as closed once this side's write end is closed, instead of a shared queue's lock
         # or a half-written message that would block every other worker and this reader.
         reader, writer = self.ctx.Pipe(duplex=False)
-        p = self.ctx.Process(target=worker_main, args=(wid, self.args, inbox, writer),
+        args, gpu = self.args, None
+        if self.gpus:  # a replacement takes the GPU its lost worker left
+            from bench.render import least_loaded
+
+            gpu = least_loaded(self.gpus, [w["gpu"] for w in self.workers.values()])
+            args = dict(args, env={**args["env"], "CUDA_VISIBLE_DEVICES": gpu})
+        p = self.ctx.Process(target=worker_main, args=(wid, args, inbox, writer),
                              daemon=True)
         p.start()
         writer.close()
         self.workers[wid] = {"proc": p, "inbox": inbox, "conn": reader, "specs": {},
                              "since": None, "ready": False, "scene": None,
-                             "spawned": time.monotonic()}
+                             "spawned": time.monotonic(), "gpu": gpu}
 
     def run(self, todo: list[EpisodeSpec]) -> None:
         groups: "collections.OrderedDict[str, collections.deque]" = collections.OrderedDict()

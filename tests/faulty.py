@@ -180,3 +180,14 @@ class BatchFaultsPolicy(RandomPolicy):
             marker.write_text("1")
             os.kill(os.getpid(), signal.SIGKILL)
         return super().act(obs)
+
+
+class SeesGpusPolicy(RandomPolicy):
+    """Says, in its config (so in the identity a worker reports when ready), which GPUs its
+    process was given."""
+
+    name = "sees_gpus"
+
+    def __init__(self, **config):
+        super().__init__(**config)
+        self.config["seen_cuda_visible_devices"] = os.environ.get("CUDA_VISIBLE_DEVICES")
