@@ -426,15 +426,16 @@ class RunDir:
             pass
         finally:
             tmp.unlink(missing_ok=True)
-        try:
-            old = json.loads(path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError):
-            old = None
-        if old is not None and canonical_json(old) == canonical_json(identity):
-            return
-        if first and not self._has_rows() and self._alone():  # nothing written under the old one
-            atomic_write(path, text, durable=True)
-            return
+        with self._manifest_lock():  # a sibling taking over a no-rows dir is seen whole
+            try:
+                old = json.loads(path.read_text())
+            except (json.JSONDecodeError, UnicodeDecodeError):
+                old = None
+            if old is not None and canonical_json(old) == canonical_json(identity):
+                return
+            if first and not self._has_rows() and self._alone():  # nothing under the old one
+                atomic_write(path, text, durable=True)
+                return
         if old is None:
             raise BenchError(f"{path} is corrupt (not JSON) and {self.path} holds rows: the "
                              "policy that wrote them cannot be checked; pass a new --out")
