@@ -49,25 +49,69 @@ def setup_gl(slot: int | None = None) -> str:
 
 
 NVIDIA_PROC = "/proc/driver/nvidia/gpus"
+# prints one character per EGL device: "n" where it is an NVIDIA GPU (EGL_NV_device_cuda)
+_EGL_PROBE = (
+    "import ctypes\n"
+    "from mujoco.egl import egl_ext as E\n"
+    "from OpenGL import EGL\n"
+    "q = ctypes.CFUNCTYPE(ctypes.c_char_p, EGL.EGLDeviceEXT, EGL.EGLint)("
+    "EGL.eglGetProcAddress('eglQueryDeviceStringEXT'))\n"
+    "print(''.join('n' if b'EGL_NV_device_cuda' in (q(d, EGL.EGL_EXTENSIONS) or b'') else '-'"
+    " for d in E.eglQueryDevicesEXT()))\n")
 
 
 def gpu_ids(environ=None, proc: str | None = None) -> list[str]:
     """The GPUs this process may use, as CUDA_VISIBLE_DEVICES entries: that variable's where it
-    is set (empty: none), else one per GPU the NVIDIA driver lists. [] on a machine without."""
+    is set (empty: none; CUDA ignores the entries from an invalid one such as -1 on), else one
+    per GPU the NVIDIA driver lists. [] on a machine without."""
     environ = os.environ if environ is None else environ
     cvd = environ.get("CUDA_VISIBLE_DEVICES")
     if cvd is not None:
         ids = [d.strip() for d in cvd.split(",") if d.strip()]
-        return [] if not ids or ids[0].startswith("-") else ids
+        cut = next((i for i, d in enumerate(ids) if d.startswith("-")), len(ids))
+        return ids[:cut]
     try:
         return [str(i) for i in range(len(os.listdir(proc or NVIDIA_PROC)))]
     except OSError:
         return []
 
 
-def spread_gpus(pool: list[str], environ=None, device: str = "") -> tuple[list[str], str]:
+def gpu_models(proc: str | None = None) -> list[str]:
+    """The model of each GPU the NVIDIA driver lists (bus order), from its information file."""
+    proc = proc or NVIDIA_PROC
+    out = []
+    try:
+        buses = sorted(os.listdir(proc))
+    except OSError:
+        return []
+    for bus in buses:
+        try:
+            with open(os.path.join(proc, bus, "information")) as f:
+                out.append(next((ln.split(":", 1)[1].strip() for ln in f
+                                 if ln.startswith("Model:")), "?"))
+        except OSError:
+            out.append("?")
+    return out
+
+
+def egl_devices() -> str | None:
+    """One character per EGL device ("n": an NVIDIA GPU, "-": another, such as Mesa's software
+    device), asked of a fresh process; None when EGL cannot be asked."""
+    env = dict(os.environ, MUJOCO_GL="egl", PYOPENGL_PLATFORM="egl")
+    try:
+        p = subprocess.run([sys.executable, "-c", _EGL_PROBE], env=env, capture_output=True,
+                           text=True, timeout=60)
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    return p.stdout.strip() if p.returncode == 0 else None
+
+
+def spread_gpus(pool: list[str], environ=None, device: str = "", models: list[str] = (),
+                egl: str | None = None, backend: str = "egl") -> tuple[list[str], str]:
     """The GPUs that local workers are spread over (worker i sees one GPU, as both its CUDA
-    device 0 and its EGL device), and why not where they are not: [] with a reason."""
+    device 0 and, under EGL, the device robosuite renders on: EGL device int(that id)), and
+    why not where they are not: [] with a reason. ``models``: the driver's GPU models;
+    ``egl``: ``egl_devices()``."""
     environ = os.environ if environ is None else environ
     if len(pool) < 2:
         return [], ""
@@ -76,8 +120,27 @@ def spread_gpus(pool: list[str], environ=None, device: str = "") -> tuple[list[s
     if ":" in (device or ""):
         return [], f"--device {device} names one GPU"
     if not all(d.isdigit() for d in pool):
-        return [], "CUDA_VISIBLE_DEVICES names GPUs by UUID, not by index"
+        return [], "CUDA_VISIBLE_DEVICES names GPUs by UUID or MIG id, not by index"
+    if len(set(models)) > 1:
+        # each renders differently: a run's rows must come from one renderer
+        return [], f"the GPUs are of different models ({', '.join(sorted(set(models)))})"
+    if backend == "egl":
+        if egl is None:
+            return [], "EGL could not be asked which devices it renders on"
+        if any(int(g) >= len(egl) or egl[int(g)] != "n" for g in pool):
+            return [], (f"EGL renders on {egl.count('n')} NVIDIA GPU(s) of its {len(egl)} "
+                        "device(s), not on each of these (no NVIDIA EGL library, as in a "
+                        "container without the graphics capability?)")
     return pool, ""
+
+
+def local_gpu_split(backend: str, device: str = "") -> tuple[list[str], str]:
+    """``spread_gpus`` for this machine (the EGL probe runs only where there are 2+ GPUs)."""
+    pool = gpu_ids()
+    if len(pool) < 2:
+        return [], ""
+    return spread_gpus(pool, device=device, models=gpu_models(),
+                       egl=egl_devices() if backend == "egl" else None, backend=backend)
 
 
 def least_loaded(pool: list[str], taken: list[str]) -> str:
@@ -85,18 +148,49 @@ def least_loaded(pool: list[str], taken: list[str]) -> str:
     return min(pool, key=lambda g: (taken.count(g), pool.index(g)))
 
 
+_CLAIM: list = []  # the open file of this process's claim on an EGL device
+
+
+def claim_device(candidates: list[int], where: str | None = None) -> int:
+    """The device of ``candidates`` the fewest live processes of this node have claimed: the
+    claim is a lock on a file in the node's temp dir, freed when the process ends (Ray env
+    actors of one node, started in any order and replaced at any time, fill its GPUs in
+    turn)."""
+    import fcntl
+    import tempfile
+
+    d = where or os.path.join(tempfile.gettempdir(), f"bench-egl-{os.getuid()}")
+    os.makedirs(d, exist_ok=True)
+    for rank in range(1024):
+        for i in candidates:
+            fd = os.open(os.path.join(d, f"device{i}.{rank}"), os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                os.close(fd)
+                continue
+            _CLAIM.append(fd)
+            return i
+    return candidates[0]
+
+
 def _egl_device(backend: str, slot: int | None = None) -> None:
     """robosuite picks its EGL device from CUDA_VISIBLE_DEVICES and fails on an empty one
     (``int('')``): the value Ray gives every actor that holds no GPU on a GPU node, and a
     common way to hide GPUs from torch. Rendering then does not depend on CUDA: name EGL
     device 0 (the first GPU, or Mesa's software device) instead, which leaves torch's view of
-    the GPUs as it was. Worker ``slot`` of several takes device slot mod (the node's GPUs), so
-    a node's Ray env actors do not all render on its first GPU. An explicit
-    MUJOCO_EGL_DEVICE_ID wins."""
+    the GPUs as it was. A worker (``slot`` given) on a node whose EGL renders on several NVIDIA
+    GPUs of one model claims the least used of them instead, so a node's Ray env actors do not
+    all render on its first GPU. An explicit MUJOCO_EGL_DEVICE_ID wins."""
     if backend == "egl" and os.environ.get("CUDA_VISIBLE_DEVICES") == "" \
             and not os.environ.get("MUJOCO_EGL_DEVICE_ID"):
-        n = len(gpu_ids({}))
-        os.environ["MUJOCO_EGL_DEVICE_ID"] = str(slot % n if slot is not None and n else 0)
+        dev = 0
+        if slot is not None and len(gpu_ids({})) >= 2 and len(set(gpu_models())) == 1:
+            egl = egl_devices() or ""
+            nvidia = [i for i, c in enumerate(egl) if c == "n"]
+            if len(nvidia) >= 2:
+                dev = claim_device(nvidia)
+        os.environ["MUJOCO_EGL_DEVICE_ID"] = str(dev)
 
 
 _GL_INFO: list = []

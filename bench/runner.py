@@ -187,17 +187,16 @@ class LocalExecutor:
             self.args["env"]["LP_NUM_THREADS"] = "1"
         self.gpus: list[str] = []
         if opts.workers > 1 and self.spreads_gpus:
-            from bench.render import gpu_ids, spread_gpus
+            from bench.render import local_gpu_split
 
-            pool = gpu_ids()
-            self.gpus, why = spread_gpus(pool, device=str(cfg.policy_config.get("device", "")))
+            self.gpus, why = local_gpu_split(backend, str(cfg.policy_config.get("device", "")))
             if self.gpus:
                 # as Ray gives each GPU actor its own: every worker loads its model and renders
                 # on one GPU, instead of all of them on the first
-                print(f"note: {opts.workers} workers spread over GPUs {','.join(self.gpus)} "
+                print(f"note: the workers are spread over GPUs {','.join(self.gpus)} "
                       "(each sees its GPU as cuda:0 and renders on it)", file=sys.stderr)
             elif why:
-                print(f"note: the {opts.workers} workers share the GPUs as they are ({why})",
+                print(f"note: the workers share the GPUs as they are ({why})",
                       file=sys.stderr)
         self.workers: dict[int, dict] = {}
         self.next_wid = 0
