@@ -81,15 +81,16 @@ class CrashThenUnloadablePolicy(CrashOncePolicy):
         super().__init__(marker_dir, bad_init, **config)
 
     def act(self, obs):
-        # a surviving worker holds its episode until the replacement has failed (and 2 s more
-        # for the driver to see it), so the sweep cannot end before the driver gives it up
+        # a surviving worker holds its episode until the replacement has failed (and 5 s more
+        # for the driver to see it: its loop looks once a second), so the sweep does not end
+        # before the driver gives the replacement up
         crashed = any(self.marker_dir.glob(f"{self.name}-*"))
         if crashed and not getattr(self, "_waited", False):
             self._waited = True
             t0 = time.time()
             while not (self.marker_dir / "refused").exists() and time.time() - t0 < 120:
                 time.sleep(0.1)
-            time.sleep(2)
+            time.sleep(5)
         return super().act(obs)
 
 
