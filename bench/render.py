@@ -103,7 +103,8 @@ def egl_devices() -> str | None:
                            text=True, timeout=60)
     except (OSError, subprocess.TimeoutExpired):
         return None
-    return p.stdout.strip() if p.returncode == 0 else None
+    lines = p.stdout.strip().splitlines()  # the last line: a library may print before it
+    return lines[-1].strip() if p.returncode == 0 and lines else None
 
 
 def spread_gpus(pool: list[str], environ=None, device: str = "", models: list[str] = (),
@@ -152,26 +153,59 @@ _CLAIM: list = []  # the open file of this process's claim on an EGL device
 
 
 def claim_device(candidates: list[int], where: str | None = None) -> int:
-    """The device of ``candidates`` the fewest live processes of this node have claimed: the
-    claim is a lock on a file in the node's temp dir, freed when the process ends (Ray env
-    actors of one node, started in any order and replaced at any time, fill its GPUs in
-    turn)."""
+    """The device of ``candidates`` that the fewest live processes of this node have claimed
+    (the first of the ties). A claim is a lock on a file in the node's temp dir, freed when its
+    process ends, so Ray env actors of one node, started in any order and replaced at any time,
+    share its GPUs; counting and claiming happen under one node-wide lock. Where the temp dir
+    takes no locks (some network file systems), device ``candidates[0]``."""
     import fcntl
     import tempfile
 
     d = where or os.path.join(tempfile.gettempdir(), f"bench-egl-{os.getuid()}")
-    os.makedirs(d, exist_ok=True)
-    for rank in range(1024):
+    fds = []
+
+    def try_lock(path: str):
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        fds.append(fd)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return None
+        return fd
+
+    try:
+        os.makedirs(d, exist_ok=True)
+        guard = os.open(os.path.join(d, "claims.lock"), os.O_RDWR | os.O_CREAT, 0o644)
+        fds.append(guard)
+        fcntl.flock(guard, fcntl.LOCK_EX)
+        held: dict[int, int] = {}
+        free: dict[int, str] = {}
         for i in candidates:
-            fd = os.open(os.path.join(d, f"device{i}.{rank}"), os.O_RDWR | os.O_CREAT, 0o644)
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                os.close(fd)
-                continue
-            _CLAIM.append(fd)
-            return i
-    return candidates[0]
+            held[i] = 0
+            for rank in range(4096):
+                path = os.path.join(d, f"device{i}.{rank}")
+                if not os.path.exists(path):
+                    free.setdefault(i, path)
+                    break
+                fd = try_lock(path)
+                if fd is None:
+                    held[i] += 1
+                else:  # a claim whose process ended: free again
+                    fcntl.flock(fd, fcntl.LOCK_UN)
+                    free.setdefault(i, path)
+        best = min((i for i in candidates if i in free), key=lambda i: (held[i],
+                                                                        candidates.index(i)))
+        fd = try_lock(free[best])
+        if fd is None:
+            return candidates[0]
+        fds.remove(fd)
+        _CLAIM.append(fd)
+        return best
+    except (OSError, ValueError):  # no locks here, no space, read-only: no claim
+        return candidates[0]
+    finally:
+        for fd in fds:
+            os.close(fd)  # the guard's lock ends with it
 
 
 def _egl_device(backend: str, slot: int | None = None) -> None:

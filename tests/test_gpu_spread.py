@@ -53,20 +53,21 @@ def test_the_gpu_pool_and_when_it_is_spread(tmp_path):
     assert least_loaded(["0", "1"], ["1"]) == "0"
 
 
-def test_this_machines_egl_is_asked_and_mesa_is_not_spread(monkeypatch):
-    """The real probe on this machine's EGL (Mesa's software device): two GPUs named in
-    CUDA_VISIBLE_DEVICES would make worker 1 ask robosuite for EGL device 1, which does not
-    exist here, so nothing is spread and the run renders as before."""
+def test_this_machines_egl_is_asked(monkeypatch):
+    """The real probe on this machine's EGL. Here that is Mesa's software device: two GPUs
+    named in CUDA_VISIBLE_DEVICES would make worker 1 ask robosuite for EGL device 1, which
+    does not exist, so nothing is spread and the run renders as before. (On a machine whose
+    EGL lists NVIDIA GPUs the split follows what it lists.)"""
     from bench.render import egl_devices, local_gpu_split
 
-    if os.environ.get("MUJOCO_GL", "egl") != "egl":
-        pytest.fail("these tests run under EGL (scripts/install.sh installs Mesa's)")
     devices = egl_devices()
-    assert devices and "n" not in devices, devices
+    assert devices is not None and set(devices) <= {"n", "-"}, devices
     monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "0,1")
     monkeypatch.delenv("MUJOCO_EGL_DEVICE_ID", raising=False)
-    gpus, why = local_gpu_split("egl")
-    assert gpus == [] and f"NVIDIA GPU(s) of its {len(devices)} device(s)" in why
+    got = local_gpu_split("egl")
+    assert got == spread_gpus(["0", "1"], {}, models=gpu_models(), egl=devices)
+    if devices.count("n") < 2:  # as on this machine
+        assert got[0] == [] and f"NVIDIA GPU(s) of its {len(devices)} device(s)" in got[1]
 
 
 def test_workers_are_spread_over_the_gpus_and_a_replacement_takes_the_free_one(
@@ -148,27 +149,52 @@ def test_a_nodes_processes_claim_its_gpus_in_turn(tmp_path):
         procs.append(p)
         return int(p.stdout.readline())
 
+    def end(i):
+        procs[i].stdin.close()
+        procs[i].wait(30)
+
     try:
-        assert [start() for _ in range(3)] == [0, 2, 0]
-        procs[1].stdin.close()  # the process on device 2 ends
-        procs[1].wait(30)
-        assert start() == 2
-        assert start() == 2  # device 0 is claimed twice, device 2 once
+        assert [start() for _ in range(3)] == [0, 2, 0]  # procs 0, 1, 2
+        end(1)  # the process on device 2 ends
+        assert start() == 2  # proc 3
+        assert start() == 2  # proc 4: device 0 is held twice, device 2 once
+        for i in (0, 3, 4):
+            end(i)  # left: proc 2, on device 0 (its rank 1); rank 0 of both is free
+        assert start() == 2  # the least held device, not the lowest free rank
     finally:
         for p in procs:
             if p.poll() is None:
                 p.stdin.close()
                 p.wait(30)
     assert claim_device([1], where) == 1  # this process too
+    ro = tmp_path / "read_only"
+    ro.mkdir()
+    ro.chmod(0o500)
+    if os.access(ro, os.W_OK):  # root writes anyway: a path under a file cannot be made
+        ro = tmp_path / "a_file"
+        ro.write_text("")
+    assert claim_device([2, 3], str(ro / "claims")) == 2  # no claim possible: the first
 
 
-def test_ray_env_actors_render_on_device_0_without_several_nvidia_egl_devices(monkeypatch):
+def test_ray_env_actors_render_on_device_0_without_several_nvidia_egl_devices(tmp_path,
+                                                                             monkeypatch):
+    """Stand-ins for a node's driver listing and EGL probe; whatever this machine has."""
+    import tempfile
+
     import bench.render as render
 
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
     monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "")
-    monkeypatch.delenv("MUJOCO_EGL_DEVICE_ID", raising=False)
-    render._egl_device("egl", 3)  # this machine: no NVIDIA GPU, EGL on Mesa
-    assert os.environ["MUJOCO_EGL_DEVICE_ID"] == "0"
+    nodes = [([], [], ""),  # no NVIDIA driver
+             (["0", "1"], ["NVIDIA H100"] * 2, "n-"),  # EGL renders on one of the two
+             (["0", "1"], ["NVIDIA H100"] * 2, "-")]  # EGL on Mesa only
+    for ids, models, egl in nodes:
+        monkeypatch.setattr(render, "gpu_ids", lambda environ=None, proc=None, v=ids: v)
+        monkeypatch.setattr(render, "gpu_models", lambda proc=None, v=models: v)
+        monkeypatch.setattr(render, "egl_devices", lambda v=egl: v)
+        monkeypatch.delenv("MUJOCO_EGL_DEVICE_ID", raising=False)
+        render._egl_device("egl", 3)
+        assert os.environ["MUJOCO_EGL_DEVICE_ID"] == "0", (ids, egl)
     monkeypatch.setenv("MUJOCO_EGL_DEVICE_ID", "1")  # the user's choice wins
     render._egl_device("egl", 0)
     assert os.environ["MUJOCO_EGL_DEVICE_ID"] == "1"
