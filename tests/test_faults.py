@@ -24,7 +24,7 @@ def attempts(run_dir):
 
 
 def base(out, policy, n=2, *extra):
-    return ["run", "--policy", policy, "--suite", "libero_spatial", "--tasks", "0",
+    return ["run", "--policy", policy, "--suite", "libero_goal", "--tasks", "2",
             "--episodes-per-task", str(n), "--out", str(out), *FAST, *extra]
 
 
@@ -62,7 +62,7 @@ def test_nan_actions_are_the_policys_failure_not_an_error(tmp_path):
     assert not attempts(out)  # nothing to retry
     rep = run_bench("report", str(out), check=True).stdout
     pol = "tests.faulty:NaNPolicy"
-    assert f"| {pol} | 0.0 | - | - | - | 0.0* |" in rep and "Errors" not in rep
+    assert f"| {pol} | - | - | 0.0 | - | 0.0* |" in rep and "Errors" not in rep
     assert "counted as failures" in rep and f"| {pol} | invalid_action | 2 |" in rep
 
 
