@@ -170,6 +170,7 @@ START_TIMEOUT_S = int(_t) if _t.isdigit() and int(_t) > 0 else 600
 
 class LocalExecutor:
     spreads_gpus = True  # over this machine's GPUs (Ray places its actors itself)
+
     def __init__(self, cfg: RunConfig, opts: ExecOptions, rd: RunDir, summary: Summary,
                  backend: str):
         self.cfg, self.opts, self.rd, self.summary = cfg, opts, rd, summary
@@ -230,7 +231,7 @@ class LocalExecutor:
         if self.gpus:  # a replacement takes the GPU its lost worker left
             from bench.render import least_loaded
 
-            gpu = least_loaded(self.gpus, [w["gpu"] for w in self.workers.values()])
+            gpu = least_loaded(self.gpus, [w.get("gpu") for w in self.workers.values()])
             args = dict(args, env={**args["env"], "CUDA_VISIBLE_DEVICES": gpu})
         p = self.ctx.Process(target=worker_main, args=(wid, args, inbox, writer),
                              daemon=True)
