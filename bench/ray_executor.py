@@ -53,7 +53,7 @@ def _actor_classes(ray):
             from bench.render import setup_gl
             from bench.worker import Worker
 
-            setup_gl(slot=wid)
+            setup_gl(claim_gpu=True)
             policy = ActorPolicy(policy_actor, args["policy"]) if policy_actor else None
             self.worker = Worker(args["policy"], args["policy_config"], args["protocol"],
                                  args.get("video_dir"), args.get("hard_reset", False),

@@ -31,19 +31,20 @@ def _probe(backend: str) -> bool:
     return proc.returncode == 0
 
 
-def setup_gl(slot: int | None = None) -> str:
-    """Choose the GL backend for this process and its children; return its name. ``slot``: the
-    worker number, in a worker (see ``_egl_device``)."""
+def setup_gl(claim_gpu: bool = False) -> str:
+    """Choose the GL backend for this process and its children; return its name.
+    ``claim_gpu``: this process is a worker that may claim one of the node's GPUs to render on
+    (see ``_egl_device``)."""
     chosen = os.environ.get("MUJOCO_GL")
     if chosen:
         os.environ.setdefault("PYOPENGL_PLATFORM", chosen if chosen != "glfw" else "")
-        _egl_device(chosen, slot)
+        _egl_device(chosen, claim_gpu)
         return chosen
     for backend in _BACKENDS:
         if _probe(backend):
             os.environ["MUJOCO_GL"] = backend
             os.environ["PYOPENGL_PLATFORM"] = backend
-            _egl_device(backend, slot)
+            _egl_device(backend, claim_gpu)
             return backend
     raise DependencyNotInstalled(HINT)
 
@@ -208,18 +209,18 @@ def claim_device(candidates: list[int], where: str | None = None) -> int:
             os.close(fd)  # the guard's lock ends with it
 
 
-def _egl_device(backend: str, slot: int | None = None) -> None:
+def _egl_device(backend: str, claim_gpu: bool = False) -> None:
     """robosuite picks its EGL device from CUDA_VISIBLE_DEVICES and fails on an empty one
     (``int('')``): the value Ray gives every actor that holds no GPU on a GPU node, and a
     common way to hide GPUs from torch. Rendering then does not depend on CUDA: name EGL
     device 0 (the first GPU, or Mesa's software device) instead, which leaves torch's view of
-    the GPUs as it was. A worker (``slot`` given) on a node whose EGL renders on several NVIDIA
+    the GPUs as it was. A worker (``claim_gpu``) on a node whose EGL renders on several NVIDIA
     GPUs of one model claims the least used of them instead, so a node's Ray env actors do not
     all render on its first GPU. An explicit MUJOCO_EGL_DEVICE_ID wins."""
     if backend == "egl" and os.environ.get("CUDA_VISIBLE_DEVICES") == "" \
             and not os.environ.get("MUJOCO_EGL_DEVICE_ID"):
         dev = 0
-        if slot is not None and len(gpu_ids({})) >= 2 and len(set(gpu_models())) == 1:
+        if claim_gpu and len(gpu_ids({})) >= 2 and len(set(gpu_models())) == 1:
             egl = egl_devices() or ""
             nvidia = [i for i, c in enumerate(egl) if c == "n"]
             if len(nvidia) >= 2:

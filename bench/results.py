@@ -321,12 +321,7 @@ class RunDir:
         if not self.shard:
             return True
         fd = self._lock_fds[0]
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            alone = False
-        else:
-            alone = True
+        alone = _flock_nb(fd, fcntl.LOCK_EX)
         if not _flock_shared(fd):
             raise BenchError(f"{self.path} is in use by another run; wait for it, or give this "
                              "run its own --out") from None

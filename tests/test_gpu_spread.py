@@ -193,10 +193,10 @@ def test_ray_env_actors_render_on_device_0_without_several_nvidia_egl_devices(tm
         monkeypatch.setattr(render, "gpu_models", lambda proc=None, v=models: v)
         monkeypatch.setattr(render, "egl_devices", lambda v=egl: v)
         monkeypatch.delenv("MUJOCO_EGL_DEVICE_ID", raising=False)
-        render._egl_device("egl", 3)
+        render._egl_device("egl", True)
         assert os.environ["MUJOCO_EGL_DEVICE_ID"] == "0", (ids, egl)
     monkeypatch.setenv("MUJOCO_EGL_DEVICE_ID", "1")  # the user's choice wins
-    render._egl_device("egl", 0)
+    render._egl_device("egl", True)
     assert os.environ["MUJOCO_EGL_DEVICE_ID"] == "1"
 
 
@@ -215,10 +215,10 @@ def test_ray_env_actors_claim_the_nvidia_egl_devices(tmp_path, monkeypatch):
     got = []
     for _ in range(3):
         monkeypatch.delenv("MUJOCO_EGL_DEVICE_ID", raising=False)
-        render._egl_device("egl", 5)
+        render._egl_device("egl", True)
         got.append(os.environ["MUJOCO_EGL_DEVICE_ID"])
     assert got == ["0", "2", "0"]
     monkeypatch.setattr(render, "gpu_models", lambda proc=None: ["NVIDIA H100", "NVIDIA A100"])
     monkeypatch.delenv("MUJOCO_EGL_DEVICE_ID")
-    render._egl_device("egl", 5)  # two models: one renderer for all, device 0
+    render._egl_device("egl", True)  # two models: one renderer for all, device 0
     assert os.environ["MUJOCO_EGL_DEVICE_ID"] == "0"
