@@ -282,7 +282,7 @@ class Table:
         self.substitutes = collections.defaultdict(collections.Counter)
         #: partial[label] = columns holding rows from a run that has not finished, or error rows
         self.partial = collections.defaultdict(set)
-        #: cover[label][column][seed] = the episodes (seed aside) the seed's rows are of
+        #: cover[label][column][seed] = the episodes (seed aside) the seed's ok rows are of
         self.cover = collections.defaultdict(
             lambda: collections.defaultdict(lambda: collections.defaultdict(set)))
 
@@ -293,14 +293,16 @@ class Table:
         # ended in an error that `--retry-errors` may turn into a success or a failure
         if run is None or run.complete is not True or row["status"] != "ok":
             self.partial[pol].add(column)
-        self.cover[pol][column][int(row["seed"])].add(
-            tuple(row.get(k) for k in ("suite", "task_suite", "task_id", "task_name",
-                                       "init_state")))
         if row.get("fidelity") == "substitute":
             self.substitutes[pol][column] += 1
         if row["status"] != "ok":
             self.errors[pol][column] += 1
             return
+        # the episodes a seed's rate is over: its ok rows only, so a seed whose rows are all
+        # (or partly) errors reads as covering other episodes, not as a like-for-like seed
+        self.cover[pol][column][int(row["seed"])].add(
+            tuple(row.get(k) for k in ("suite", "task_suite", "task_id", "task_name",
+                                       "init_state")))
         c = self.counts[pol][column][int(row["seed"])]
         c[0] += int(row["success"])
         c[1] += 1
@@ -513,8 +515,9 @@ def markdown(tables: list[Table], detail: bool) -> str:
                          "rows are excluded (see Runs): provisional, not a final number.")
         if any(t.uneven(p, c) for p in t.policies() for c in t.shown()):
             notes.append(f"{UNEVEN} its seeds cover different episodes (runs of other tasks or "
-                         "episodes per task, see Runs): the mean over seeds averages unlike sets; "
-                         "run the missing episodes or report the seeds apart.")
+                         "episodes per task, or error rows in one seed, see Runs): the mean "
+                         "over seeds averages unlike sets; run the missing episodes or report "
+                         "the seeds apart.")
         if t.after and t.average:
             notes.append(f"Avg. is over {', '.join(t.names.get(c, c) for c in t.columns)} only.")
         if notes:

@@ -494,3 +494,41 @@ def test_short_chunks_are_counted_in_the_report(tmp_path):
     rows[1]["flags"] = "broken_rewrite;short_chunk"
     md = report.render([write(tmp_path, rows)])
     assert "Episodes replanned sooner than their protocol" in md and "| p | 2 |" in md
+
+
+def test_the_mean_over_seeds_weighs_seeds_equally_not_episodes(tmp_path):
+    """Seed 1 3/4, seed 2 1/2 over the same episodes' task: the cell is (0.75 + 0.5) / 2 =
+    0.625, where pooling the six episodes would give 4/6."""
+    rows = [row("p", "libero_goal", 1, s) for s in (1, 1, 1, 0)]
+    rows += [row("p", "libero_goal", 2, s) for s in (1, 0)]
+    t = report.build_tables(report.load([write(tmp_path, rows, manifest=manifest(
+        6, seeds=[1, 2]))]))[0]
+    assert t.cell("p", "libero_goal") == pytest.approx(0.625)
+
+
+def test_a_seed_of_only_error_rows_is_not_read_as_a_like_seed(tmp_path):
+    """Camera: seed 42 2/4 ok, seed 43 four error rows; noise: both seeds 1/1. The camera
+    cell is seed 42's rate alone, so Avg. (camera of one seed, noise of two) is marked as
+    mixing seeds; a camera seed with 1 ok row and 3 errors is marked as uneven."""
+    def plus(seed, succ, dim, init, status="ok"):
+        r = row("p", "libero_goal", seed, succ, status=status, dimension=dim, plus=True,
+                error="policy: boom" if status == "error" else "")
+        r["init_state"] = init
+        return r
+    rows = [plus(42, s, "camera", i) for i, s in enumerate((1, 1, 0, 0))]
+    rows += [plus(43, "", "camera", i, status="error") for i in range(4)]
+    rows += [plus(s, 1, "noise", 0) for s in (42, 43)]
+    d = write(tmp_path, rows, "a", manifest(10, seeds=[42, 43], suite="libero_plus"))
+    t = [t for t in report.build_tables(report.load([d])) if t.title == "LIBERO-Plus"][0]
+    assert t.cell("p", "camera") == 0.5 and t.seeds_differ("p") and not t.final("p")
+    assert not t.uneven("p", "camera") and not t.uneven("p", "noise")
+    md = report.render([d])
+    assert "| p | 50.00\u2020 | - | - | - | - | 100.00 | - | 75.00*\u2020\u2021 |" in md
+    assert "\u2021 on Avg. and Pooled: its columns hold different seeds" in md
+    rows = [plus(42, s, "camera", i) for i, s in enumerate((1, 1, 0, 0))]
+    rows += [plus(43, 1, "camera", 0)] + [plus(43, "", "camera", i, status="error")
+                                          for i in (1, 2, 3)]
+    d = write(tmp_path, rows, "b", manifest(8, seeds=[42, 43], suite="libero_plus"))
+    t = [t for t in report.build_tables(report.load([d])) if t.title == "LIBERO-Plus"][0]
+    assert t.uneven("p", "camera") and t.cell("p", "camera") == pytest.approx(0.75)
+    assert "or error rows in one seed" in report.render([d])
