@@ -41,7 +41,8 @@ def resolve(rows: list[dict], name: str) -> str:
 def paired(rows: list[dict], a: str, b: str):
     """The pairs per group, and per group the scenes left out (a row on one side only, or an
     error row on either) and whether the group is provisional (a run behind it has not
-    finished, or an error row may still be retried into a result)."""
+    finished, or an error row may still be retried into a result); and the pairs whose two
+    episodes ran under different conditions (protocol, step limit), by the two conditions."""
     a, b = resolve(rows, a), resolve(rows, b)
     by = {a: {}, b: {}}
     seen: dict[str, dict] = {a: {}, b: {}}
@@ -56,6 +57,7 @@ def paired(rows: list[dict], a: str, b: str):
     out: dict[str, list] = collections.defaultdict(list)
     excluded: collections.Counter = collections.Counter()
     provisional: set = set()
+    unlike: collections.Counter = collections.Counter()
     for key in sorted(set(seen[a]) | set(seen[b])):
         ra, rb = by[a].get(key), by[b].get(key)
         g = group_of(seen[a].get(key) or seen[b][key])
@@ -66,21 +68,31 @@ def paired(rows: list[dict], a: str, b: str):
                 provisional.add(g)
             continue
         out[g].append((int(ra["success"]), int(rb["success"])))
+        ca, cb = (tuple(r.get(k) or "" for k in ("protocol", "max_steps")) for r in (ra, rb))
+        if ca != cb:
+            unlike[(ca, cb)] += 1
         if any(r.get("_run") is None or r["_run"].complete is not True for r in (ra, rb)):
             provisional.add(g)
     if not out:
         raise BenchError(f"--compare: {a} and {b} share no episodes (same suite, seeds and "
                          "variants are needed)")
-    return out, excluded, provisional
+    return out, excluded, provisional, unlike
 
 
 def compare_md(rows: list[dict], a: str, b: str) -> str:
-    ps, excluded, provisional = paired(rows, a, b)
+    ps, excluded, provisional, unlike = paired(rows, a, b)
     a, b = resolve(rows, a), resolve(rows, b)
-    lines = [f"### Paired comparison: {a} - {b} (same scenes, same seeds)",
-             f"| group | pairs | left out | {a} (%) | {b} (%) | diff (pp) | 95% CI (paired "
-             f"bootstrap) | McNemar p | {a} wins | {b} wins |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [f"### Paired comparison: {a} - {b} (same scenes, same seeds)"]
+    if unlike:  # a pair is then the same scene, not the same episode
+        lines.append(f"**{sum(unlike.values())} of {sum(map(len, ps.values()))} pairs ran under "
+                     "different conditions**: " + "; ".join(
+                         f"{n} with {a} at protocol {pa or '?'}, {ma or '?'} steps and {b} at "
+                         f"{pb or '?'}, {mb or '?'} steps"
+                         for ((pa, ma), (pb, mb)), n in sorted(unlike.items())) +
+                     ". Their difference includes the protocol's, not only the policies'.\n")
+    lines.append(f"| group | pairs | left out | {a} (%) | {b} (%) | diff (pp) | 95% CI "
+                 f"(paired bootstrap) | McNemar p | {a} wins | {b} wins |")
+    lines.append("|---|---|---|---|---|---|---|---|---|---|")
     allp = []
     for g in sorted(ps) + ["all (pooled)"]:
         pr = allp if g == "all (pooled)" else ps[g]

@@ -532,3 +532,20 @@ def test_a_seed_of_only_error_rows_is_not_read_as_a_like_seed(tmp_path):
     t = [t for t in report.build_tables(report.load([d])) if t.title == "LIBERO-Plus"][0]
     assert t.uneven("p", "camera") and t.cell("p", "camera") == pytest.approx(0.75)
     assert "or error rows in one seed" in report.render([d])
+
+
+def test_compare_says_when_pairs_ran_under_different_protocols(tmp_path):
+    """The same scenes under openpi (220 steps) and fastwam (400 steps): paired, but said."""
+    rows = []
+    for i in range(3):
+        for pol, proto, steps in (("A", "openpi", "220"), ("B", "fastwam", "400")):
+            r = row(pol, "libero_spatial", 42, i % 2)
+            r.update(scene_key=f"s{i}", protocol=proto, max_steps=steps)
+            rows.append(r)
+    md = report.render([write(tmp_path, rows)], compare=("A", "B"))
+    assert ("**3 of 3 pairs ran under different conditions**: 3 with A at protocol openpi, "
+            "220 steps and B at fastwam, 400 steps.") in md
+    for r in rows:
+        r.update(protocol="openpi", max_steps="220")
+    md = report.render([write(tmp_path, rows, "same")], compare=("A", "B"))
+    assert "different conditions" not in md
