@@ -25,11 +25,12 @@ import dataclasses
 import io
 import json
 import os
+import sys
 from pathlib import Path
 
 from bench import stats
 from bench.errors import BenchError
-from bench.results import MANIFEST, POLICY, latest_by_key, read_rows
+from bench.results import MANIFEST, POLICY, latest_by_key, read_rows, repeated_ok
 from bench.suites import PROTOCOLS, SUITE_COLUMNS
 
 LIBERO_COLS = ["libero_spatial", "libero_object", "libero_goal", "libero_10"]
@@ -101,6 +102,10 @@ class Run:
                 **{f"versions.file.{k}": v.get("sha256_ends") for k, v in
                    (pol.get("files") or {}).items()
                    if isinstance(v, dict)}}
+
+
+def _note(msg: str) -> None:
+    print(msg, file=sys.stderr)
 
 
 def _read_json(path: Path) -> dict:
@@ -234,7 +239,12 @@ def load_runs(paths) -> list[Run]:
     for d, fs in sorted(by_dir.items()):
         rows = []
         for f in fs:
-            rows.extend(read_rows(f))
+            rows.extend(read_rows(f, log=_note))
+        twice = repeated_ok(rows)
+        if twice:
+            _note(f"warning: {d} holds more than one ok row for {len(twice)} episode(s) (first: "
+                  f"{twice[0]}); the latest of each is counted. `bench run` writes one per "
+                  "episode, so its files were merged or edited")
         run = Run(d, _read_manifest(d), list(latest_by_key(rows).values()))
         for r in run.rows:
             r["_run"] = run

@@ -12,6 +12,7 @@ Guarantees:
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import csv
 import datetime
@@ -130,9 +131,10 @@ READ_COLUMNS = {"episode_key", "policy", "suite", "task_suite", "dimension", "le
                 "seed", "success", "status", "error", "scene_key"}
 
 
-def read_rows(path: Path) -> list[dict]:
-    """Rows of one episodes.csv, in file order (a torn last line is never returned). A row that
-    cannot be counted (bad status, seed or success) is an error naming its file and line."""
+def read_rows(path: Path, log=None) -> list[dict]:
+    """Rows of one episodes.csv, in file order (a torn last line is never returned; ``log``, if
+    given, is told of one). A row that cannot be counted (bad status, seed or success) is an
+    error naming its file and line."""
     path = Path(path)
     if not path.is_file():
         return []
@@ -144,6 +146,9 @@ def read_rows(path: Path) -> list[dict]:
                          "dir written by `bench run`") from None
     if text and not text.endswith("\n"):
         text = text[: text.rfind("\n") + 1]
+        if log:
+            log(f"note: {path} ends in a partial line (a run writing it now, or one killed "
+                "mid-write: resuming that run moves it aside); it is not counted")
     reader = csv.DictReader(io.StringIO(text))
     if reader.fieldnames is None:
         return []
@@ -174,6 +179,13 @@ def _bad_field(r: dict) -> str:
     if not r["episode_key"]:
         return "an empty episode_key"
     return ""
+
+
+def repeated_ok(rows: list[dict]) -> list[str]:
+    """Keys with more than one ok row. ``bench run`` writes one per episode (it never reruns a
+    finished one), so these come from merged or edited files."""
+    n = collections.Counter(r["episode_key"] for r in rows if r["status"] == "ok")
+    return sorted(k for k, c in n.items() if c > 1)
 
 
 def latest_by_key(rows: list[dict]) -> dict[str, dict]:

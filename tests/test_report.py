@@ -549,3 +549,19 @@ def test_compare_says_when_pairs_ran_under_different_protocols(tmp_path):
         r.update(protocol="openpi", max_steps="220")
     md = report.render([write(tmp_path, rows, "same")], compare=("A", "B"))
     assert "different conditions" not in md
+
+
+def test_a_partial_last_line_and_repeated_ok_rows_are_said_not_dropped_unseen(tmp_path, capsys):
+    rows = [row("p", "libero_goal", 42, 1, key="a"), row("p", "libero_goal", 42, 0, key="b")]
+    d = write(tmp_path, rows)
+    with open(d / "episodes.csv", "a") as f:
+        f.write("c,p,libero_goal")  # a row being written, or torn by a kill
+    t = report.build_tables(report.load([d]))[0]
+    assert t.cell("p", "libero_goal") == 0.5
+    err = capsys.readouterr().err
+    assert "ends in a partial line" in err and "not counted" in err
+    d = write(tmp_path, rows + [row("p", "libero_goal", 42, 0, key="a")], "twice")
+    t = report.build_tables(report.load([d]))[0]
+    assert t.cell("p", "libero_goal") == 0.0  # the latest row of "a"
+    err = capsys.readouterr().err
+    assert "more than one ok row for 1 episode(s) (first: a)" in err
