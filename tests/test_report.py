@@ -565,3 +565,20 @@ def test_a_partial_last_line_and_repeated_ok_rows_are_said_not_dropped_unseen(tm
     assert t.cell("p", "libero_goal") == 0.0  # the latest row of "a"
     err = capsys.readouterr().err
     assert "more than one ok row for 1 episode(s) (first: a)" in err
+
+
+def test_the_paper_reference_rows_are_protocol_mds_and_each_avg_is_its_columns_mean():
+    import re
+
+    from bench.reference import PAPER_LIBERO, PAPER_PLUS
+    from tests.helpers import SHARED
+
+    text = " ".join((SHARED / "PROTOCOL.md").read_text().split())
+    num = r"(\d+\.\d+)"
+    for table, width in ((PAPER_PLUS, 7), (PAPER_LIBERO, 4)):
+        assert len(table) == 4
+        for name, (vals, avg) in table.items():
+            pat = re.escape(name) + " " + " / ".join([num] * width) + " = " + num
+            found = [tuple(map(float, m)) for m in re.findall(pat, text)]
+            assert (*vals, avg) in found, (name, found)
+            assert sum(vals) / width == pytest.approx(avg, abs=0.006)  # as the paper rounds
