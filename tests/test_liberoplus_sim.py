@@ -12,7 +12,7 @@ pytestmark = pytest.mark.sim
 def test_official_sample_two_seeds_report_compare_reference(tmp_path):
     common = ["run", "--suite", "libero_plus", "--seeds", "2", "--task-suites", "libero_spatial",
               "--sample", "7", "--max-steps", "8", "--wait-steps", "2", "--image-size", "64",
-              "--quiet"]
+              "--quiet", "--workers", "2"]
     run_bench(*common, "--policy", "random", "--out", str(tmp_path / "random"), check=True,
               timeout=900)
     run_bench(*common, "--policy", "noop", "--out", str(tmp_path / "noop"), check=True,
