@@ -65,6 +65,10 @@ class EpisodeSpec:
     scene_file: str = ""
 
     def identity(self, with_policy: bool = True) -> dict:
+        """What makes the episode this one (its key, and without the policy its scene_key). The
+        step limit, wait and replan steps and image size are not in it: they are the run's
+        config, which a resume compares whole and the report splits labels by, so
+        ``scene_key`` pairs one scene across policies run under different protocols."""
         d = {"suite": self.suite, "task_suite": self.task_suite, "task_id": self.task_id,
              "dimension": self.dimension, "variant": self.variant, "init_state": self.init_state,
              "seed": self.seed,

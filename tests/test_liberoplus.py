@@ -185,3 +185,21 @@ def test_tasks_selects_base_tasks_before_the_sample(tmp_path):
                       "--out", str(out))
         assert p.returncode != 0 and msg in p.stderr and "Traceback" not in p.stderr
         assert not out.exists()
+
+
+def test_task_suites_are_read_as_suite_names_are_and_only_liberoplus_ones():
+    import argparse
+
+    from bench.cli import liberoplus_extra
+
+    def extra(**kw):
+        return liberoplus_extra(argparse.Namespace(**kw), "libero_plus")
+
+    assert extra(task_suites="libero_spatial, libero_long")["task_suites"] == \
+        "libero_spatial,libero_10"
+    assert extra(dimensions=" camera ,noise")["dimensions"] == "camera,noise"
+    for bad, msg in (("libero_90", "libero_90 is not a LIBERO-Plus suite"),
+                     ("", "'' is not a LIBERO-Plus suite"),
+                     ("libero_10,libero_long", "lists libero_10 more than once")):
+        with pytest.raises(BenchError, match=re.escape(msg)):
+            extra(task_suites=bad)
