@@ -289,6 +289,9 @@ class Table:
         self.counts = collections.defaultdict(
             lambda: collections.defaultdict(lambda: collections.defaultdict(lambda: [0, 0])))
         self.errors = collections.defaultdict(collections.Counter)
+        #: err_seed[label][column][seed] = error rows (the bounds: errors_md)
+        self.err_seed = collections.defaultdict(
+            lambda: collections.defaultdict(collections.Counter))
         self.substitutes = collections.defaultdict(collections.Counter)
         #: partial[label] = columns holding rows from a run that has not finished, or error rows
         self.partial = collections.defaultdict(set)
@@ -307,6 +310,7 @@ class Table:
             self.substitutes[pol][column] += 1
         if row["status"] != "ok":
             self.errors[pol][column] += 1
+            self.err_seed[pol][column][int(row["seed"])] += 1
             return
         # the episodes a seed's rate is over: its ok rows only, so a seed whose rows are all
         # (or partly) errors reads as covering other episodes, not as a like-for-like seed
@@ -321,6 +325,23 @@ class Table:
         seeds = self.counts[pol].get(col, {})
         rates = [k / n for k, n in seeds.values() if n]
         return stats.mean(rates) if rates else None
+
+    def bounds(self, pol: str, col: str | None = None) -> tuple[float, float] | None:
+        """The cell (or with no ``col`` the Avg.) if every error row were a failure, and if
+        every one were a success: where the number can end once they are rerun. The first is
+        how openpi's LIBERO loop counts an episode that raised."""
+        if col is None:
+            bs = [self.bounds(pol, c) for c in self.columns]
+            bs = [b for b in bs if b is not None]
+            return (stats.mean(b[0] for b in bs), stats.mean(b[1] for b in bs)) if bs else None
+        ok, err = self.counts[pol].get(col, {}), self.err_seed[pol].get(col, {})
+        lo, hi = [], []
+        for seed in set(ok) | set(err):
+            (k, n), e = ok.get(seed, (0, 0)), err.get(seed, 0)
+            if n + e:
+                lo.append(k / (n + e))
+                hi.append((k + e) / (n + e))
+        return (stats.mean(lo), stats.mean(hi)) if lo else None
 
     def avg(self, pol: str) -> float | None:
         vals = [self.cell(pol, c) for c in self.columns]
@@ -563,7 +584,7 @@ def detail_md(t: Table) -> str:
     return "\n".join(lines) + "\n"
 
 
-def errors_md(rows: list[dict]) -> str:
+def errors_md(rows: list[dict], tables: list[Table] = ()) -> str:
     lines = []
     errs = collections.Counter((label_of(r), r["error"].split(":")[0])
                                for r in rows if r["status"] != "ok")
@@ -571,6 +592,25 @@ def errors_md(rows: list[dict]) -> str:
         lines += ["### Errors (excluded from rates)", "| Policy | reason | episodes |",
                   "|---|---|---|"]
         lines += [f"| {p} | {reason} | {n} |" for (p, reason), n in sorted(errs.items())]
+    for t in tables:  # what the error rows can still do to each number
+        pols = [p for p in t.policies() if any(t.errors[p][c] for c in t.shown())]
+        if not pols:
+            continue
+        head = (["Policy"] + [t.names.get(c, c) for c in t.columns] + (["Avg."] if t.average
+                                                                       else [])
+                + [t.names.get(c, c) for c in t.after])
+        lines += ["", f"### {t.title}: each number with its error rows all failures \u2013 all "
+                  "successes",
+                  "Rerunning them (`--retry-errors`) lands the number in this range. The first "
+                  "is how openpi's LIBERO loop counts an episode that raised.", "",
+                  "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        for p in pols:
+            cells = []
+            for c in t.columns + ([None] if t.average else []) + t.after:
+                b = t.bounds(p, c)
+                cells.append("-" if b is None else
+                             f"{_pct(b[0], t.digits)}\u2013{_pct(b[1], t.digits)}")
+            lines.append("| " + " | ".join([p] + cells) + " |")
     failed = collections.Counter((label_of(r), r["error"].split(":")[0])
                                  for r in rows if r["status"] == "ok" and r.get("error"))
     if failed:
@@ -635,7 +675,8 @@ def render(paths, fmt: str = "md", detail: bool = False, compare=None, reference
         w.writeheader()
         w.writerows(as_records(tables))
         return buf.getvalue()
-    parts = [runs_md(runs), environment_md(runs), markdown(tables, detail), errors_md(rows)]
+    parts = [runs_md(runs), environment_md(runs), markdown(tables, detail),
+             errors_md(rows, tables)]
     if compare:
         from bench.compare import compare_md
 
