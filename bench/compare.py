@@ -38,6 +38,12 @@ def resolve(rows: list[dict], name: str) -> str:
                      f"{', '.join(labels)}")
 
 
+def scene_of(row: dict) -> tuple:
+    """The scene a row ran, whatever its seed: its seeds' pairs are resampled together."""
+    return tuple(row.get(k) for k in ("suite", "task_suite", "task_id", "dimension", "variant",
+                                      "init_state", "instruction"))
+
+
 def paired(rows: list[dict], a: str, b: str):
     """The pairs per group, and per group the scenes left out (a row on one side only, or an
     error row on either) and whether the group is provisional (a run behind it has not
@@ -48,9 +54,10 @@ def paired(rows: list[dict], a: str, b: str):
     seen: dict[str, dict] = {a: {}, b: {}}
     for r in rows:
         if label_of(r) in by:
-            seen[label_of(r)][r["scene_key"]] = r
+            key = r.get("scene_key") or r["episode_key"]  # rows without one pair with none
+            seen[label_of(r)][key] = r
             if r["status"] == "ok":
-                by[label_of(r)][r["scene_key"]] = r
+                by[label_of(r)][key] = r
     for p in (a, b):
         if not by[p]:
             raise BenchError(f"--compare: no ok rows for policy {p!r}")
@@ -67,7 +74,7 @@ def paired(rows: list[dict], a: str, b: str):
                                                                  seen[b].get(key))):
                 provisional.add(g)
             continue
-        out[g].append((int(ra["success"]), int(rb["success"])))
+        out[g].append((int(ra["success"]), int(rb["success"]), scene_of(ra)))
         ca, cb = (tuple(r.get(k) or "" for k in ("protocol", "max_steps")) for r in (ra, rb))
         if ca != cb:
             unlike[(ca, cb)] += 1
@@ -103,10 +110,10 @@ def compare_md(rows: list[dict], a: str, b: str) -> str:
             allp.extend(pr)
             out, mark = excluded[g], PARTIAL if g in provisional else ""
             g = g[1] if len({t for t, _ in ps}) == 1 else f"{g[0]}: {g[1]}"
-        xa, xb = [x for x, _ in pr], [y for _, y in pr]
-        d, lo, hi = stats.paired_bootstrap(xa, xb)
-        wa = sum(1 for x, y in pr if x > y)
-        wb = sum(1 for x, y in pr if y > x)
+        xa, xb = [p[0] for p in pr], [p[1] for p in pr]
+        d, lo, hi = stats.paired_bootstrap(xa, xb, clusters=[p[2] for p in pr])
+        wa = sum(1 for x, y, _ in pr if x > y)
+        wb = sum(1 for x, y, _ in pr if y > x)
         lines.append(f"| {g}{mark} | {len(pr)} | {out} | {100 * stats.mean(xa):.1f} | "
                      f"{100 * stats.mean(xb):.1f} | {100 * d:+.1f} | [{100 * lo:+.1f}, "
                      f"{100 * hi:+.1f}] | {stats.mcnemar_p(wb, wa):.3g} | {wa} | {wb} |")
@@ -115,15 +122,17 @@ def compare_md(rows: list[dict], a: str, b: str) -> str:
         if len(groups) < 2:
             continue
         d, lo, hi = stats.stratified_bootstrap(groups)
-        ma = stats.mean(stats.mean(x for x, _ in g) for g in groups)
-        mb = stats.mean(stats.mean(y for _, y in g) for g in groups)
+        ma = stats.mean(stats.mean(p[0] for p in g) for g in groups)
+        mb = stats.mean(stats.mean(p[1] for p in g) for g in groups)
         n = sum(map(len, groups))
         out = sum(excluded[(table, c)] for c in cols if (table, c) in ps)
         mark = PARTIAL if any((table, c) in provisional for c in cols if (table, c) in ps) else ""
         lines.append(f"| {table}: mean over the {len(groups)} groups (unweighted, as Avg.){mark} "
                      f"| {n} | {out} | {100 * ma:.1f} | {100 * mb:.1f} | {100 * d:+.1f} | "
                      f"[{100 * lo:+.1f}, {100 * hi:+.1f}] (resampled within groups) | - | - | - |")
-    lines.append("\nLeft out: scenes with an ok row on one side only (not run by the other, or "
+    lines.append("\nIntervals resample scenes, a scene's seeds together (they are not "
+                 "independent draws); McNemar's p counts each pair as independent.")
+    lines.append("Left out: scenes with an ok row on one side only (not run by the other, or "
                  "an error row there); they are in no pair.")
     unpaired = sorted(g for g in excluded if g not in ps)
     if unpaired:  # counted in all (pooled)'s left out, and in no group row

@@ -31,32 +31,53 @@ def std(xs):
     return math.sqrt(sum((x - m) ** 2 for x in xs) / (len(xs) - 1))
 
 
-def paired_bootstrap(a: list[int], b: list[int], n_boot: int = 2000, seed: int = 0):
-    """Difference mean(a) - mean(b) over paired outcomes with a 95% percentile interval."""
+def _units(d: list[int], clusters=None) -> list[tuple[int, int]]:
+    """(sum of differences, pairs) per resampling unit: each pair, or each cluster of pairs."""
+    if clusters is None:
+        return [(x, 1) for x in d]
+    agg: dict = {}
+    for x, c in zip(d, clusters):
+        s, n = agg.get(c, (0, 0))
+        agg[c] = (s + x, n + 1)
+    return list(agg.values())
+
+
+def _resample(units: list[tuple[int, int]], rng: random.Random) -> float:
+    m, s, n = len(units), 0, 0
+    for _ in range(m):
+        us, un = units[rng.randrange(m)]
+        s, n = s + us, n + un
+    return s / n
+
+
+def paired_bootstrap(a: list[int], b: list[int], n_boot: int = 2000, seed: int = 0,
+                     clusters=None):
+    """Difference mean(a) - mean(b) over paired outcomes with a 95% percentile interval. With
+    ``clusters`` (a label per pair) whole clusters are resampled, not pairs: the pairs of one
+    scene under several seeds are not independent draws."""
     n = len(a)
     if n == 0:
         return (float("nan"), float("nan"), float("nan"))
     d = [x - y for x, y in zip(a, b)]
+    units = _units(d, clusters)
     rng = random.Random(seed)
-    boots = sorted(sum(d[rng.randrange(n)] for _ in range(n)) / n for _ in range(n_boot))
+    boots = sorted(_resample(units, rng) for _ in range(n_boot))
     return (sum(d) / n, boots[int(0.025 * n_boot)], boots[int(0.975 * n_boot) - 1])
 
 
-def stratified_bootstrap(groups: list[list[tuple[int, int]]], n_boot: int = 2000, seed: int = 0):
+def stratified_bootstrap(groups: list[list[tuple]], n_boot: int = 2000, seed: int = 0):
     """The unweighted mean over groups of each group's paired difference, with a 95% percentile
-    interval from resampling pairs within each group (the groups' sizes stay fixed)."""
+    interval from resampling within each group (each keeps its number of units). A pair is
+    (a, b), or (a, b, cluster) to resample clusters of pairs as ``paired_bootstrap`` does."""
     groups = [g for g in groups if g]
     if not groups:
         return (float("nan"), float("nan"), float("nan"))
-    diffs = [[x - y for x, y in g] for g in groups]
+    units = [_units([p[0] - p[1] for p in g], [p[2] for p in g] if len(g[0]) > 2 else None)
+             for g in groups]
     rng = random.Random(seed)
-
-    def avg(ds):
-        return sum(sum(d) / len(d) for d in ds) / len(ds)
-
-    boots = sorted(avg([[d[rng.randrange(len(d))] for _ in d] for d in diffs])
-                   for _ in range(n_boot))
-    return (avg(diffs), boots[int(0.025 * n_boot)], boots[int(0.975 * n_boot) - 1])
+    est = sum(sum(s for s, _ in u) / sum(n for _, n in u) for u in units) / len(units)
+    boots = sorted(sum(_resample(u, rng) for u in units) / len(units) for _ in range(n_boot))
+    return (est, boots[int(0.025 * n_boot)], boots[int(0.975 * n_boot) - 1])
 
 
 def mcnemar_p(b_only: int, a_only: int) -> float:

@@ -586,3 +586,35 @@ def test_the_paper_reference_rows_are_protocol_mds_and_each_avg_is_its_columns_m
             found = [tuple(map(float, m)) for m in re.findall(pat, text)]
             assert (*vals, avg) in found, (name, found)
             assert sum(vals) / width == pytest.approx(avg, abs=0.006)  # as the paper rounds
+
+
+def test_the_paired_intervals_resample_a_scenes_seeds_together():
+    a, b = [1, 1, 0, 0, 1, 0], [0, 0, 0, 0, 1, 1]
+    # without clusters, the pairs' classic bootstrap (as before clusters existed)
+    assert stats.paired_bootstrap(a, b) == stats.paired_bootstrap(a, b, clusters=range(6))
+    # one scene: nothing to resample, the interval is the estimate
+    assert stats.paired_bootstrap(a, b, clusters=["s"] * 6) == pytest.approx((1 / 6,) * 3)
+    # three scenes of two seeds each, the seeds agreeing: wider than six independent pairs
+    a2, b2 = [1, 1, 0, 0, 1, 1], [0, 0, 0, 0, 1, 1]
+    _, lo_p, hi_p = stats.paired_bootstrap(a2, b2)
+    _, lo_c, hi_c = stats.paired_bootstrap(a2, b2, clusters=["s", "s", "t", "t", "u", "u"])
+    assert hi_c - lo_c > hi_p - lo_p
+    g = [(1, 0, "s"), (1, 0, "s"), (0, 0, "t")]
+    assert stats.stratified_bootstrap([g, g])[0] == pytest.approx(2 / 3)
+
+
+def test_compare_pairs_a_scene_across_seeds_as_one_unit(tmp_path):
+    rows = []
+    for seed in (42, 43):
+        for i, (x, y) in enumerate([(1, 0), (1, 1), (0, 0)]):
+            for pol, s in (("A", x), ("B", y)):
+                r = row(pol, "libero_goal", seed, s, dimension="camera", plus=True)
+                r.update(scene_key=f"scene{i}-{seed}", init_state=str(i))
+                rows.append(r)
+    md = report.render([write(tmp_path, rows)], compare=("A", "B"))
+    d, lo, hi = stats.paired_bootstrap([1, 1, 0] * 2, [0, 1, 0] * 2,
+                                       clusters=[("libero_plus", "libero_goal", "0", "camera", "",
+                                                  str(i), "") for i in range(3)] * 2)
+    assert f"| camera\u2020 | 6 | 0 | 66.7 | 33.3 | {100 * d:+.1f} | [{100 * lo:+.1f}, " \
+           f"{100 * hi:+.1f}] |" in md
+    assert "Intervals resample scenes, a scene's seeds together" in md
