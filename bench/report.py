@@ -609,7 +609,8 @@ def errors_md(rows: list[dict], tables: list[Table] = ()) -> str:
             for c in t.columns + ([None] if t.average else []) + t.after:
                 b = t.bounds(p, c)
                 cells.append("-" if b is None else
-                             f"{_pct(b[0], t.digits)}\u2013{_pct(b[1], t.digits)}")
+                             f"{_pct(b[0], t.digits)}\u2013{_pct(b[1], t.digits)}"
+                             + ("*" if c is None and not t.complete(p) else ""))
             lines.append("| " + " | ".join([p] + cells) + " |")
     failed = collections.Counter((label_of(r), r["error"].split(":")[0])
                                  for r in rows if r["status"] == "ok" and r.get("error"))

@@ -55,7 +55,7 @@ def test_libero_table_mean_over_seeds_and_unweighted_avg(tmp_path):
     # object, seed 1: 1/2 ok and 1 error is 1/3 to 2/3; seed 2 2/2: the cell 66.7 to 83.3
     assert t.bounds("p", "libero_object") == pytest.approx(((1 / 3 + 1) / 2, (2 / 3 + 1) / 2))
     assert "each number with its error rows all failures \u2013 all successes" in md
-    assert "| p | 50.0\u201350.0 | 66.7\u201383.3 | - | - | 58.3\u201366.7 |" in md
+    assert "| p | 50.0\u201350.0 | 66.7\u201383.3 | - | - | 58.3\u201366.7* |" in md
     recs = json.loads(report.render([d], fmt="json"))
     sp = [r for r in recs if r["column"] == "libero_spatial" and r["seed"] == 1][0]
     assert (sp["successes"], sp["episodes"]) == (3, 4)
