@@ -631,7 +631,12 @@ def errors_md(rows: list[dict], tables: list[Table] = ()) -> str:
 
 
 RECORD_FIELDS = ["table", "policy", "column", "seed", "successes", "episodes", "rate", "errors",
-                 "substitutes", "final"]
+                 "substitutes", "final", "rate_errors_failed", "rate_errors_succeeded"]
+
+
+def _bound_fields(b) -> dict:
+    """The rate with the error rows all failures / all successes (errors_md)."""
+    return {} if b is None else {"rate_errors_failed": b[0], "rate_errors_succeeded": b[1]}
 
 
 def as_records(tables: list[Table]) -> list[dict]:
@@ -649,10 +654,12 @@ def as_records(tables: list[Table]) -> list[dict]:
                                  "rate": k / n if n else None, "final": fin})
                 recs.append({"table": t.title, "policy": pol, "column": col, "seed": "mean",
                              "rate": t.cell(pol, col), "errors": t.errors[pol][col],
-                             "substitutes": t.substitutes[pol][col], "final": fin})
+                             "substitutes": t.substitutes[pol][col], "final": fin,
+                             **_bound_fields(t.bounds(pol, col))})
             if t.average:
                 recs.append({"table": t.title, "policy": pol, "column": "Avg.", "seed": "mean",
-                             "rate": t.avg(pol), "final": t.final(pol)})
+                             "rate": t.avg(pol), "final": t.final(pol),
+                             **_bound_fields(t.bounds(pol))})
             if t.title.startswith("LIBERO-Plus"):
                 k, n = t.pooled(pol)
                 recs.append({"table": t.title, "policy": pol, "column": "Pooled", "seed": "all",

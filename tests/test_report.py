@@ -59,6 +59,8 @@ def test_libero_table_mean_over_seeds_and_unweighted_avg(tmp_path):
     recs = json.loads(report.render([d], fmt="json"))
     sp = [r for r in recs if r["column"] == "libero_spatial" and r["seed"] == 1][0]
     assert (sp["successes"], sp["episodes"]) == (3, 4)
+    ob = [r for r in recs if r["column"] == "libero_object" and r["seed"] == "mean"][0]
+    assert (ob["rate_errors_failed"], ob["rate_errors_succeeded"]) == pytest.approx((2 / 3, 5 / 6))
 
 
 def test_plus_known_answer(tmp_path):
