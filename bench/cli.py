@@ -166,23 +166,24 @@ def liberoplus_extra(a, suite: str | None = None) -> dict:
     for k in ("limit", "sample", "episodes_per_level"):
         if k in out and out[k] < 1:
             raise BenchError(f"--{k.replace('_', '-')} must be >= 1, got {out[k]}")
-    for k in ("dimensions", "task_suites"):
-        if k not in out:
-            continue
-        names = [x.strip() for x in out[k].split(",") if x.strip()]
-        if k == "task_suites":  # as --suite takes them: libero_long is libero_10
-            from bench.liberoplus import PLUS_SUITES
-            from bench.suites import canonical_suite
+    if out.get("task_suites") and suite == "libero_plus":
+        # as --suite takes them (libero_long is libero_10), and only the four that LIBERO-Plus
+        # perturbs. Every value accepted before this was already in this form, so no run's
+        # config (and default --out) changes; the sweep keeps its names as given.
+        from bench.liberoplus import PLUS_SUITES
+        from bench.suites import canonical_suite
 
-            names = [canonical_suite(x) for x in names]
-            bad = [x for x in names if x not in PLUS_SUITES]
-            if bad or not names:
-                raise BenchError(f"--task-suites: {', '.join(bad) or repr(out[k])} is not a "
-                                 f"LIBERO-Plus suite; choose from {', '.join(PLUS_SUITES)}")
+        names = [canonical_suite(x.strip()) for x in out["task_suites"].split(",") if x.strip()]
+        bad = [x for x in names if x not in PLUS_SUITES]
+        if bad:
+            raise BenchError(f"--task-suites: {', '.join(bad)} is not a LIBERO-Plus suite; "
+                             f"choose from {', '.join(PLUS_SUITES)}")
+        out["task_suites"] = ",".join(names)
+    for k in ("dimensions", "task_suites"):
+        names = [x.strip() for x in (out.get(k) or "").split(",") if x.strip()]
         dup = sorted({x for x in names if names.count(x) > 1})
         if dup:
             raise BenchError(f"--{k.replace('_', '-')} lists {', '.join(dup)} more than once")
-        out[k] = ",".join(names)
     if suite is not None:
         for k, suites in PLUS_OPTIONS.items():
             if k in out and suite not in suites and out[k] != PLUS_DEFAULTS.get(k):

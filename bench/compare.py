@@ -39,9 +39,11 @@ def resolve(rows: list[dict], name: str) -> str:
 
 
 def scene_of(row: dict) -> tuple:
-    """The scene a row ran, whatever its seed: its seeds' pairs are resampled together."""
-    return tuple(row.get(k) for k in ("suite", "task_suite", "task_id", "dimension", "variant",
-                                      "init_state", "instruction"))
+    """The scene a row ran, whatever its seed: its seeds' pairs are resampled together. From
+    what the plan set (a LIBERO-Plus variant is its task_name), not from ``variant`` or
+    ``instruction``, which hold what a transform realised, drawn per seed."""
+    return tuple(row.get(k) for k in ("suite", "task_suite", "task_id", "task_name", "dimension",
+                                      "init_state", "fidelity"))
 
 
 def paired(rows: list[dict], a: str, b: str):
@@ -86,10 +88,19 @@ def paired(rows: list[dict], a: str, b: str):
     return out, excluded, provisional, unlike
 
 
+def _interval(lo: float, hi: float, groups) -> str:
+    """The bootstrap interval, or "-" where no group has two scenes to resample: every
+    resample is then the estimate, and a zero-width interval would read as certainty."""
+    if all(len({p[2] for p in g}) < 2 for g in groups):
+        return "- (one scene)"
+    return f"[{100 * lo:+.1f}, {100 * hi:+.1f}]"
+
+
 def compare_md(rows: list[dict], a: str, b: str) -> str:
     ps, excluded, provisional, unlike = paired(rows, a, b)
     a, b = resolve(rows, a), resolve(rows, b)
     lines = [f"### Paired comparison: {a} - {b} (same scenes, same seeds)"]
+    unlike = {k: n for k, n in unlike.items() if all(k[0]) and all(k[1])}  # both recorded
     if unlike:  # a pair is then the same scene, not the same episode
         lines.append(f"**{sum(unlike.values())} of {sum(map(len, ps.values()))} pairs ran under "
                      "different conditions**: " + "; ".join(
@@ -115,8 +126,8 @@ def compare_md(rows: list[dict], a: str, b: str) -> str:
         wa = sum(1 for x, y, _ in pr if x > y)
         wb = sum(1 for x, y, _ in pr if y > x)
         lines.append(f"| {g}{mark} | {len(pr)} | {out} | {100 * stats.mean(xa):.1f} | "
-                     f"{100 * stats.mean(xb):.1f} | {100 * d:+.1f} | [{100 * lo:+.1f}, "
-                     f"{100 * hi:+.1f}] | {stats.mcnemar_p(wb, wa):.3g} | {wa} | {wb} |")
+                     f"{100 * stats.mean(xb):.1f} | {100 * d:+.1f} | "
+                     f"{_interval(lo, hi, [pr])} | {stats.mcnemar_p(wb, wa):.3g} | {wa} | {wb} |")
     for table, cols in AVERAGED.items():  # one mean per benchmark, over its Avg.'s columns
         groups = [ps[(table, c)] for c in cols if (table, c) in ps]
         if len(groups) < 2:
@@ -129,7 +140,7 @@ def compare_md(rows: list[dict], a: str, b: str) -> str:
         mark = PARTIAL if any((table, c) in provisional for c in cols if (table, c) in ps) else ""
         lines.append(f"| {table}: mean over the {len(groups)} groups (unweighted, as Avg.){mark} "
                      f"| {n} | {out} | {100 * ma:.1f} | {100 * mb:.1f} | {100 * d:+.1f} | "
-                     f"[{100 * lo:+.1f}, {100 * hi:+.1f}] (resampled within groups) | - | - | - |")
+                     f"{_interval(lo, hi, groups)} (resampled within groups) | - | - | - |")
     lines.append("\nIntervals resample scenes, a scene's seeds together (they are not "
                  "independent draws); McNemar's p counts each pair as independent.")
     lines.append("Left out: scenes with an ok row on one side only (not run by the other, or "

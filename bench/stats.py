@@ -35,6 +35,9 @@ def _units(d: list[int], clusters=None) -> list[tuple[int, int]]:
     """(sum of differences, pairs) per resampling unit: each pair, or each cluster of pairs."""
     if clusters is None:
         return [(x, 1) for x in d]
+    clusters = list(clusters)
+    if len(clusters) != len(d):
+        raise ValueError(f"{len(clusters)} cluster labels for {len(d)} pairs")
     agg: dict = {}
     for x, c in zip(d, clusters):
         s, n = agg.get(c, (0, 0))

@@ -192,14 +192,15 @@ def test_task_suites_are_read_as_suite_names_are_and_only_liberoplus_ones():
 
     from bench.cli import liberoplus_extra
 
-    def extra(**kw):
-        return liberoplus_extra(argparse.Namespace(**kw), "libero_plus")
+    def extra(suite="libero_plus", **kw):
+        return liberoplus_extra(argparse.Namespace(**kw), suite)
 
     assert extra(task_suites="libero_spatial, libero_long")["task_suites"] == \
         "libero_spatial,libero_10"
-    assert extra(dimensions=" camera ,noise")["dimensions"] == "camera,noise"
+    assert extra(task_suites="libero_goal")["task_suites"] == "libero_goal"
     for bad, msg in (("libero_90", "libero_90 is not a LIBERO-Plus suite"),
-                     ("", "'' is not a LIBERO-Plus suite"),
                      ("libero_10,libero_long", "lists libero_10 more than once")):
         with pytest.raises(BenchError, match=re.escape(msg)):
             extra(task_suites=bad)
+    # the sweep's names stay as given (its run dirs' configs hold them so)
+    assert extra("libero_plus_sweep", task_suites="libero_long")["task_suites"] == "libero_long"

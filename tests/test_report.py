@@ -236,7 +236,7 @@ def test_compare_mean_over_groups_and_markdown_only(tmp_path):
         for i in range(n):
             for pol, s in (("A", xa), ("B", 0)):
                 r = row(pol, "libero_goal", 42, s, dimension=dim, plus=True)
-                r["scene_key"] = f"{dim}{i}"
+                r.update(scene_key=f"{dim}{i}", init_state=str(i))
                 rows.append(r)
     d = write(tmp_path, rows)
     md = report.render([d], compare=("A", "B"))
@@ -592,10 +592,17 @@ def test_the_paper_reference_rows_are_protocol_mds_and_each_avg_is_its_columns_m
 
 def test_the_paired_intervals_resample_a_scenes_seeds_together():
     a, b = [1, 1, 0, 0, 1, 0], [0, 0, 0, 0, 1, 1]
-    # without clusters, the pairs' classic bootstrap (as before clusters existed)
-    assert stats.paired_bootstrap(a, b) == stats.paired_bootstrap(a, b, clusters=range(6))
-    # one scene: nothing to resample, the interval is the estimate
+    # without clusters, or one pair per cluster, the numbers of the pairs' bootstrap before
+    # clusters existed (computed with f6306a8's stats.py)
+    old = (1 / 6, -1 / 3, 2 / 3)
+    assert stats.paired_bootstrap(a, b) == pytest.approx(old, abs=1e-12)
+    assert stats.paired_bootstrap(a, b, clusters=range(6)) == pytest.approx(old, abs=1e-12)
+    assert stats.stratified_bootstrap([[(1, 0), (0, 0), (1, 1)], [(1, 1), (0, 1)]]) == \
+        pytest.approx((-1 / 12, -0.5, 1 / 3), abs=1e-12)
+    # one scene: nothing to resample, every resample is the estimate
     assert stats.paired_bootstrap(a, b, clusters=["s"] * 6) == pytest.approx((1 / 6,) * 3)
+    with pytest.raises(ValueError, match="5 cluster labels for 6 pairs"):
+        stats.paired_bootstrap(a, b, clusters=range(5))
     # three scenes of two seeds each, the seeds agreeing: wider than six independent pairs
     a2, b2 = [1, 1, 0, 0, 1, 1], [0, 0, 0, 0, 1, 1]
     _, lo_p, hi_p = stats.paired_bootstrap(a2, b2)
@@ -614,9 +621,17 @@ def test_compare_pairs_a_scene_across_seeds_as_one_unit(tmp_path):
                 r.update(scene_key=f"scene{i}-{seed}", init_state=str(i))
                 rows.append(r)
     md = report.render([write(tmp_path, rows)], compare=("A", "B"))
-    d, lo, hi = stats.paired_bootstrap([1, 1, 0] * 2, [0, 1, 0] * 2,
-                                       clusters=[("libero_plus", "libero_goal", "0", "camera", "",
-                                                  str(i), "") for i in range(3)] * 2)
+    d, lo, hi = stats.paired_bootstrap([1, 1, 0] * 2, [0, 1, 0] * 2, clusters=[0, 1, 2] * 2)
+    assert (lo, hi) != stats.paired_bootstrap([1, 1, 0] * 2, [0, 1, 0] * 2)[1:]
     assert f"| camera\u2020 | 6 | 0 | 66.7 | 33.3 | {100 * d:+.1f} | [{100 * lo:+.1f}, " \
            f"{100 * hi:+.1f}] |" in md
     assert "Intervals resample scenes, a scene's seeds together" in md
+    # a variant's transform realises other values per seed (the variant column): still one scene
+    for r in rows:
+        r["variant"] = f'{{"light": {{"seed": {r["seed"]}}}}}'
+    assert f"[{100 * lo:+.1f}, {100 * hi:+.1f}] |" in report.render(
+        [write(tmp_path, rows, "realised")], compare=("A", "B"))
+    # one scene under two seeds: no interval to give
+    one = [r for r in rows if r["init_state"] == "0"]
+    assert "| camera\u2020 | 2 | 0 | 100.0 | 0.0 | +100.0 | - (one scene) |" in report.render(
+        [write(tmp_path, one, "one")], compare=("A", "B"))
