@@ -610,7 +610,8 @@ def errors_md(rows: list[dict], tables: list[Table] = ()) -> str:
                 b = t.bounds(p, c)
                 cells.append("-" if b is None else
                              f"{_pct(b[0], t.digits)}\u2013{_pct(b[1], t.digits)}"
-                             + ("*" if c is None and not t.complete(p) else ""))
+                             + ("*" if c is None and any(t.bounds(p, x) is None
+                                                         for x in t.columns) else ""))
             lines.append("| " + " | ".join([p] + cells) + " |")
     failed = collections.Counter((label_of(r), r["error"].split(":")[0])
                                  for r in rows if r["status"] == "ok" and r.get("error"))
@@ -655,11 +656,13 @@ def as_records(tables: list[Table]) -> list[dict]:
                 recs.append({"table": t.title, "policy": pol, "column": col, "seed": "mean",
                              "rate": t.cell(pol, col), "errors": t.errors[pol][col],
                              "substitutes": t.substitutes[pol][col], "final": fin,
-                             **_bound_fields(t.bounds(pol, col))})
+                             **_bound_fields(t.bounds(pol, col) if t.errors[pol][col]
+                                             else None)})
             if t.average:
                 recs.append({"table": t.title, "policy": pol, "column": "Avg.", "seed": "mean",
                              "rate": t.avg(pol), "final": t.final(pol),
-                             **_bound_fields(t.bounds(pol))})
+                             **_bound_fields(t.bounds(pol) if any(
+                                 t.errors[pol][c] for c in t.columns) else None)})
             if t.title.startswith("LIBERO-Plus"):
                 k, n = t.pooled(pol)
                 recs.append({"table": t.title, "policy": pol, "column": "Pooled", "seed": "all",

@@ -61,6 +61,8 @@ def test_libero_table_mean_over_seeds_and_unweighted_avg(tmp_path):
     assert (sp["successes"], sp["episodes"]) == (3, 4)
     ob = [r for r in recs if r["column"] == "libero_object" and r["seed"] == "mean"][0]
     assert (ob["rate_errors_failed"], ob["rate_errors_succeeded"]) == pytest.approx((2 / 3, 5 / 6))
+    sp = [r for r in recs if r["column"] == "libero_spatial" and r["seed"] == "mean"][0]
+    assert "rate_errors_failed" not in sp  # no error rows there
 
 
 def test_plus_known_answer(tmp_path):
