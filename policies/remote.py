@@ -9,7 +9,9 @@ Non-obvious behaviours:
   ``observation/state`` (8-D float64: eef pos, axis-angle, gripper qpos) and ``prompt``.
 - A lost connection fails the episode with an EpisodeError (the runner retries the episode from
   its reset, so no episode continues on a half-broken stream); ``reset`` and the constructor
-  (re)connect with bounded exponential backoff and then give up with a clear message.
+  (re)connect with bounded exponential backoff and then give up with a clear message. A server
+  that is not up yet (refused, HTTP 5xx) is waited for up to ``connect_wait`` s (600), as
+  openpi's own client waits for a server that loads its model before it listens.
 - The API key is best given through ``$BENCH_API_KEY``: a policy arg lands in the run's manifest.
 """
 
@@ -17,6 +19,7 @@ from __future__ import annotations
 
 import os
 import socket
+import sys
 import threading
 import time
 from typing import Any
@@ -82,7 +85,7 @@ class RemotePolicy(Policy):
                  state_key: str = DEFAULT_KEYS["state_key"],
                  prompt_key: str = DEFAULT_KEYS["prompt_key"], send_size: int = 224,
                  timeout: float = 120.0, retries: int = 4, backoff: float = 0.5,
-                 max_frame_bytes: int = 64 << 20, **config: Any):
+                 max_frame_bytes: int = 64 << 20, connect_wait: float = 600.0, **config: Any):
         super().__init__(url=url, image_key=image_key, wrist_key=wrist_key, state_key=state_key,
                          prompt_key=prompt_key, send_size=int(send_size), timeout=float(timeout),
                          retries=int(retries), backoff=float(backoff),
@@ -91,8 +94,14 @@ class RemotePolicy(Policy):
             raise ValueError(f"unknown policy arg(s) {', '.join(sorted(config))}")
         if not url.startswith(("ws://", "wss://")):
             raise BenchError(f"remote needs --url ws://HOST:PORT, got {url!r}")
-        if int(send_size) < 0 or int(retries) < 0 or float(timeout) <= 0:
-            raise ValueError("send_size and retries must be >= 0 and timeout > 0")
+        if int(send_size) < 0 or int(retries) < 0 or float(timeout) <= 0 or \
+                float(connect_wait) < 0:
+            raise ValueError("send_size, retries and connect_wait must be >= 0 and timeout > 0")
+        # how long a server that is not up yet (refused, 5xx: loading its model, restarting) is
+        # waited for, as openpi's client waits. Not in the recorded config above: it changes no
+        # result, and a run dir written before it existed must resume under the same identity
+        self.connect_wait = float(connect_wait)
+        self._waiting_said = False
         self.url, self.keys = url, (image_key, wrist_key, state_key, prompt_key)
         self.api_key = api_key or os.environ.get("BENCH_API_KEY") or None
         self.send_size, self.timeout = int(send_size), float(timeout)
@@ -124,13 +133,28 @@ class RemotePolicy(Policy):
         return conn, md
 
     def _connect(self) -> None:
-        """Connect with bounded exponential backoff; EpisodeError when every try failed."""
+        """Connect with bounded exponential backoff; EpisodeError when every try failed. A
+        server that is not up yet (connection refused, HTTP 5xx) is tried for ``connect_wait``
+        seconds in all, at most 5 s apart; other failures get ``retries`` more tries."""
         from websockets.exceptions import InvalidStatus
 
         last: Exception | None = None
-        for attempt in range(self.retries + 1):
+        start, attempt = time.monotonic(), 0
+        while True:
             if attempt:
-                time.sleep(self.backoff * 2 ** (attempt - 1))
+                delay = min(5.0, self.backoff * 2 ** (attempt - 1))
+                not_up = isinstance(last, ConnectionRefusedError) or (
+                    isinstance(last, InvalidStatus) and last.response.status_code >= 500)
+                wait_on = not_up and time.monotonic() - start + delay <= self.connect_wait
+                if attempt > self.retries and not wait_on:
+                    break
+                if attempt > self.retries and not self._waiting_said:
+                    self._waiting_said = True
+                    print(f"note: the policy server at {self.url} is not up yet ({last}); "
+                          f"waiting for it up to {self.connect_wait:g} s "
+                          "(policy arg connect_wait)", file=sys.stderr, flush=True)
+                time.sleep(delay)
+            attempt += 1
             try:
                 conn, md = self._connect_once()
                 if self._connected_once and md != self.server_metadata:
@@ -142,18 +166,24 @@ class RemotePolicy(Policy):
                                      "the first one: serve it again and rerun to resume, or pass "
                                      "a new --out")
                 self._conn, self.server_metadata, self._connected_once = conn, md, True
+                self._waiting_said = False  # a later outage is said again
                 return
-            except InvalidStatus as e:  # 401 / 403 etc.: retrying will not help
+            except InvalidStatus as e:
+                if e.response.status_code >= 500:  # a proxy before a server not up yet: wait
+                    last = e
+                    continue
+                # 401 / 403 etc.: retrying will not help
                 raise BenchError(f"server {self.url} rejected the connection: HTTP "
-                                 f"{e.response.status_code} (wrong or missing API key?)") from None
+                                 f"{e.response.status_code} (a wrong URL, or a wrong or missing API key?)") from None
             except (BenchError, EpisodeError):  # refused, or another server: retrying won't help
                 raise
             except codec.DecodeError as e:
                 raise BenchError(f"server {self.url} sent malformed metadata: {e}") from None
             except Exception as e:  # refused, reset, timeout: retry
                 last = e
-        raise EpisodeError("policy", f"cannot connect to {self.url} after {self.retries + 1} tries "
-                                     f"({type(last).__name__}: {last}); is the server running?")
+        raise EpisodeError("policy", f"cannot connect to {self.url} after {attempt} tries in "
+                                     f"{time.monotonic() - start:.0f} s ({type(last).__name__}: "
+                                     f"{last}); is the server running?")
 
     def _drop(self) -> None:
         if self._conn is not None:

@@ -48,7 +48,8 @@ def scripted(replies, seen=None):
 
 
 def remote(url, **kw):
-    return make_policy("remote", {"url": url, "retries": 1, "backoff": 0.01, "timeout": 10, **kw})
+    return make_policy("remote", {"url": url, "retries": 1, "backoff": 0.01, "timeout": 10,
+                                  "connect_wait": 0, **kw})
 
 
 def test_sends_openpi_libero_observation_and_reads_actions():
@@ -112,6 +113,53 @@ def test_no_server_is_a_clear_error_after_bounded_retries():
         remote(f"ws://127.0.0.1:{free_port()}")
     with pytest.raises(BenchError, match="--url"):
         make_policy("remote", {"url": "http://x"})
+
+
+def test_a_server_that_comes_up_late_is_waited_for(capsys):
+    """Refused for ~1.5 s (an openpi server loads its model before it listens): waited for up
+    to connect_wait, with one note; without the wait, two tries and a clear error."""
+    import threading
+    import time
+
+    port = free_port()
+    late = []
+    timer = threading.Timer(1.5, lambda: late.append(scripted_on(port, [])))
+    t0 = time.monotonic()
+    timer.start()
+    try:
+        pol = remote(f"ws://127.0.0.1:{port}", connect_wait=30)
+        assert pol.server_metadata == {"name": "fake"} and time.monotonic() - t0 >= 1.4
+        err = capsys.readouterr().err
+        assert err.count("is not up yet") == 1 and "waiting for it up to 30 s" in err
+    finally:
+        timer.join()
+        for srv in late:
+            srv.stop()
+
+
+def test_http_5xx_is_waited_through_and_4xx_is_not():
+    """A proxy answers 503 while the model behind it loads: waited through; 404 fails at once."""
+    import http
+
+    answers = [http.HTTPStatus.SERVICE_UNAVAILABLE] * 3
+
+    def gate(conn, request):
+        return conn.respond(answers.pop(0), "loading\n") if answers else None
+
+    def handler(conn):
+        conn.send(codec.encode({"name": "fake"}))
+
+    srv = FakeServer(handler, process_request=gate)
+    try:
+        pol = remote(srv.url, connect_wait=30)
+        assert pol.server_metadata == {"name": "fake"} and not answers
+        answers.extend([http.HTTPStatus.NOT_FOUND] * 5)
+        pol._drop()
+        with pytest.raises(BenchError, match="HTTP 404"):  # stops the run: retrying won't help
+            pol.reset(EP)
+        assert len(answers) == 4  # one try, not retried
+    finally:
+        srv.stop()
 
 
 def scripted_on(port, replies, name="fake"):

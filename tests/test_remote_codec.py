@@ -23,6 +23,7 @@ SAMPLES = [
      "nan": np.array([np.nan, np.inf, -np.inf]), "i64": np.int64(7), "f32": np.float32(0.25),
      "nested": [{"a": np.zeros((0, 3))}, (1, 2)], "big_endian": np.arange(3, dtype=">i4")},
     {"noncontig": np.arange(12, dtype=np.float64).reshape(3, 4)[:, ::2]},
+    {"empty_str": np.str_(""), "empty_bytes": np.bytes_(b""), "empties": np.array(["", ""])},
 ]
 
 

@@ -56,10 +56,10 @@ class ServeProcess:
 class FakeServer:
     """A websockets.sync server in a thread; ``handler(conn)`` plays the server's part."""
 
-    def __init__(self, handler, port: int = 0):
+    def __init__(self, handler, port: int = 0, **kw):
         from websockets.sync.server import serve
 
-        self.server = serve(handler, "127.0.0.1", port, compression=None, max_size=None)
+        self.server = serve(handler, "127.0.0.1", port, compression=None, max_size=None, **kw)
         self.port = self.server.socket.getsockname()[1]
         self.url = f"ws://127.0.0.1:{self.port}"
         self.thread = threading.Thread(target=self.server.serve_forever, daemon=True)
