@@ -155,7 +155,7 @@ def test_http_5xx_is_waited_through_and_4xx_is_not():
         assert pol.server_metadata == {"name": "fake"} and not answers
         answers.extend([http.HTTPStatus.NOT_FOUND] * 5)
         pol._drop()
-        with pytest.raises(BenchError, match="HTTP 404"):  # stops the run: retrying won't help
+        with pytest.raises(BenchError, match="HTTP 404"):  # retrying won't help
             pol.reset(EP)
         assert len(answers) == 4  # one try, not retried
     finally:
