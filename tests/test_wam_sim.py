@@ -52,7 +52,8 @@ def test_adapter_episode_on_real_scene(tmp_path, name, episodes):
     loads = [e for e in events if e["event"] == "load"]
     calls = [e for e in events if e["event"] == "call"]
     assert len(loads) == 1, "the model must load once per worker and be kept across episodes"
-    assert 1 <= len(calls) <= 2 * episodes  # 12 steps, 10 executed per chunk -> 2 queries
+    # 10 of each 32-step chunk executed (the replan): queries at steps 0 and 10 of 12
+    assert len(calls) == sum(-(-int(r["steps"]) // 10) for r in rows)
     for c in calls:
         assert c["seed"] == 42 and c["image_shape"] == [1, 3, 224, 448]
         assert c["action_horizon"] == 32 and c["num_inference_steps"] == 10
