@@ -101,7 +101,7 @@ class RemotePolicy(Policy):
         # waited for, as openpi's client waits. Not in the recorded config above: it changes no
         # result, and a run dir written before it existed must resume under the same identity
         self.connect_wait = float(connect_wait)
-        self._waiting_said = False
+        self._waiting_said = self._fresh = False
         self.url, self.keys = url, (image_key, wrist_key, state_key, prompt_key)
         self.api_key = api_key or os.environ.get("BENCH_API_KEY") or None
         self.send_size, self.timeout = int(send_size), float(timeout)
@@ -157,7 +157,8 @@ class RemotePolicy(Policy):
             attempt += 1
             try:
                 conn, md = self._connect_once()
-                if self._connected_once and md != self.server_metadata:
+                if self._connected_once and codec.encode(md) != codec.encode(
+                        self.server_metadata):  # a frame with arrays has no plain ==
                     conn.close()
                     # every later episode would hit it: the run stops (bench.errors.RunStopped)
                     raise RunStopped(f"the server at {self.url} changed: its metadata frame "
@@ -167,6 +168,7 @@ class RemotePolicy(Policy):
                                      "a new --out")
                 self._conn, self.server_metadata, self._connected_once = conn, md, True
                 self._waiting_said = False  # a later outage is said again
+                self._fresh = True  # its first reply may wait for a compile (see act)
                 return
             except InvalidStatus as e:
                 if e.response.status_code >= 500:  # a proxy before a server not up yet: wait
@@ -225,7 +227,12 @@ class RemotePolicy(Policy):
                 conn.send(frame)
             finally:
                 timer.cancel()
-            reply = conn.recv(timeout=self.timeout)
+            # openpi compiles its model on the first call and serve_policy.py does not warm
+            # up, so a connection's first reply (queued behind other workers' too) gets the
+            # connect wait, not the per-reply timeout
+            reply = conn.recv(timeout=max(self.timeout, self.connect_wait) if self._fresh
+                              else self.timeout)
+            self._fresh = False
         except (ConnectionClosed, OSError, TimeoutError) as e:
             self._drop()
             rcvd, sent = getattr(e, "rcvd", None), getattr(e, "sent", None)

@@ -65,13 +65,13 @@ def wire_to_obs(msg, need_images: bool = True) -> dict:
             raise ValueError(f"missing {keys[1]} (or {keys[0]})")
     state = msg.get("observation/state", msg.get("state"))
     if state is not None:
-        s = np.asarray(state, dtype=np.float64).reshape(-1)
+        s = np.array(state, dtype=np.float64).reshape(-1)  # writable, not a view of the frame
         if s.shape != (8,) or not np.isfinite(s).all():
             raise ValueError(f"observation/state must be 8 finite numbers, got {list(s.shape)}")
         obs.update(eef_pos=s[:3], eef_quat=axisangle2quat(s[3:6]), gripper_qpos=s[6:8])
     for k in ("eef_pos", "eef_quat", "gripper_qpos", "joint_pos"):
         if k in msg:
-            obs[k] = np.asarray(msg[k], dtype=np.float64)
+            obs[k] = np.array(msg[k], dtype=np.float64)
     obs.setdefault("joint_pos", np.zeros(7))
     prompt = msg.get("prompt", msg.get("instruction", ""))
     if not isinstance(prompt, str):

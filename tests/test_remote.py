@@ -309,3 +309,46 @@ def test_a_reconnect_that_finds_another_server_stops_instead_of_mixing_rows():
         assert pol.metadata()["server"] == {"name": "fake"}
     finally:
         srv2.stop()
+
+
+def test_a_reconnect_to_the_same_server_with_arrays_in_its_metadata_is_accepted():
+    """openpi's metadata frame may hold arrays (norm stats): the same frame again is the same
+    server, not a failed connection (== on arrays is ambiguous)."""
+    md = {"name": "fake", "norm": {"mean": np.arange(4.0)}}
+
+    def handler(conn):
+        conn.send(codec.encode(md))
+        conn.recv()
+        conn.close()
+
+    srv = FakeServer(handler)
+    try:
+        pol = remote(srv.url)
+        with pytest.raises(EpisodeError, match="lost connection"):
+            pol.act(env_obs())
+        pol.reset(EP)  # reconnects to the same frame
+        assert pol._conn is not None
+    finally:
+        srv.stop()
+
+
+def test_a_connections_first_reply_may_take_the_connect_wait_later_ones_the_timeout():
+    """openpi compiles on its first call: the first reply of a connection is given
+    connect_wait; a later one as slow is a lost connection after ``timeout``."""
+    import time
+
+    def handler(conn):
+        conn.send(codec.encode({"name": "fake"}))
+        for _ in range(2):
+            conn.recv()
+            time.sleep(2.0)
+            conn.send(codec.encode({"actions": np.zeros((5, 7))}))
+
+    srv = FakeServer(handler)
+    try:
+        pol = remote(srv.url, timeout=1, connect_wait=10)
+        assert pol.act(env_obs()).shape == (5, 7)
+        with pytest.raises(EpisodeError, match="lost connection .*TimeoutError"):
+            pol.act(env_obs())
+    finally:
+        srv.stop()

@@ -258,6 +258,7 @@ def test_policies_get_writable_images_and_chunks_are_checked():
 
         def act(self, obs):
             obs["agentview_image"][0, 0] = 1  # a local policy may write into its input
+            obs["eef_pos"][0] = obs["gripper_qpos"][0] = 0.0  # the state too
             return np.zeros(self.shape)
 
     port = _serve_in_thread(Picky((7,)))
