@@ -352,3 +352,14 @@ def test_a_connections_first_reply_may_take_the_connect_wait_later_ones_the_time
             pol.act(env_obs())
     finally:
         srv.stop()
+
+
+@pytest.mark.parametrize("shape", [(256, 256, 3), (180, 320, 3), (97, 51, 3)])
+def test_resize_with_pad_is_openpis_on_real_pixels(shape):
+    from openpi_client import image_tools
+
+    from policies.remote import resize_with_pad
+
+    img = np.random.default_rng(0).integers(0, 256, shape, dtype=np.uint8)
+    np.testing.assert_array_equal(resize_with_pad(img, 224),
+                                  image_tools.resize_with_pad(img, 224, 224))
