@@ -10,8 +10,9 @@ Non-obvious behaviours:
 - A lost connection fails the episode with an EpisodeError (the runner retries the episode from
   its reset, so no episode continues on a half-broken stream); ``reset`` and the constructor
   (re)connect with bounded exponential backoff and then give up with a clear message. A server
-  that is not up yet (refused, HTTP 5xx) is waited for up to ``connect_wait`` s (600), as
-  openpi's own client waits for a server that loads its model before it listens.
+  that is not up yet (refused, HTTP 5xx) is waited for up to ``connect_wait`` s (480, inside
+  the 600 s a worker has to start), as openpi's own client waits for a server that loads its
+  model before it listens.
 - The API key is best given through ``$BENCH_API_KEY``: a policy arg lands in the run's manifest.
 """
 
@@ -85,7 +86,7 @@ class RemotePolicy(Policy):
                  state_key: str = DEFAULT_KEYS["state_key"],
                  prompt_key: str = DEFAULT_KEYS["prompt_key"], send_size: int = 224,
                  timeout: float = 120.0, retries: int = 4, backoff: float = 0.5,
-                 max_frame_bytes: int = 64 << 20, connect_wait: float = 600.0, **config: Any):
+                 max_frame_bytes: int = 64 << 20, connect_wait: float = 480.0, **config: Any):
         super().__init__(url=url, image_key=image_key, wrist_key=wrist_key, state_key=state_key,
                          prompt_key=prompt_key, send_size=int(send_size), timeout=float(timeout),
                          retries=int(retries), backoff=float(backoff),
@@ -176,7 +177,8 @@ class RemotePolicy(Policy):
                     continue
                 # 401 / 403 etc.: retrying will not help
                 raise BenchError(f"server {self.url} rejected the connection: HTTP "
-                                 f"{e.response.status_code} (a wrong URL, or a wrong or missing API key?)") from None
+                                 f"{e.response.status_code} (a wrong URL, or a wrong or missing "
+                                 "API key?)") from None
             except (BenchError, EpisodeError):  # refused, or another server: retrying won't help
                 raise
             except codec.DecodeError as e:
