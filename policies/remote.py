@@ -18,6 +18,7 @@ Non-obvious behaviours:
 
 from __future__ import annotations
 
+import errno
 import os
 import socket
 import sys
@@ -68,6 +69,32 @@ def ws_connect(url: str, **kw):
     return connect(url, compression=None, **extra, **kw)
 
 
+def _not_up(e: Exception | None) -> bool:
+    """A server that is not listening yet, or a tunnel / proxy in front of one: refused, reset
+    or closed before the handshake, or HTTP 5xx (websockets' own reconnect retries these)."""
+    from websockets.exceptions import InvalidMessage, InvalidStatus
+
+    if isinstance(e, InvalidStatus):
+        return e.response.status_code >= 500
+    if isinstance(e, InvalidMessage):  # closed before answering the handshake
+        return isinstance(e.__cause__, (EOFError, OSError))
+    return isinstance(e, (ConnectionRefusedError, ConnectionResetError)) or (
+        isinstance(e, OSError) and e.errno == errno.EADDRNOTAVAIL)
+
+
+def _frame_bytes(md) -> bytes:
+    """A metadata frame's bytes with every map's keys sorted: the same frame whatever order a
+    server builds it in."""
+    def canon(x):
+        if isinstance(x, dict):
+            return {k: canon(x[k]) for k in sorted(x, key=lambda k: (type(k).__name__, k))}
+        if isinstance(x, (list, tuple)):
+            return [canon(v) for v in x]
+        return x
+
+    return codec.encode(canon(md))
+
+
 def _shutdown(conn) -> None:
     try:
         conn.socket.shutdown(socket.SHUT_RDWR)
@@ -95,14 +122,17 @@ class RemotePolicy(Policy):
             raise ValueError(f"unknown policy arg(s) {', '.join(sorted(config))}")
         if not url.startswith(("ws://", "wss://")):
             raise BenchError(f"remote needs --url ws://HOST:PORT, got {url!r}")
-        if int(send_size) < 0 or int(retries) < 0 or float(timeout) <= 0 or \
-                float(connect_wait) < 0:
-            raise ValueError("send_size, retries and connect_wait must be >= 0 and timeout > 0")
+        if not (int(send_size) >= 0 and int(retries) >= 0 and float(timeout) > 0
+                and float(connect_wait) >= 0 and float(backoff) >= 0):
+            raise ValueError("send_size, retries, backoff and connect_wait must be >= 0 and "
+                             "timeout > 0")
         # how long a server that is not up yet (refused, 5xx: loading its model, restarting) is
         # waited for, as openpi's client waits. Not in the recorded config above: it changes no
         # result, and a run dir written before it existed must resume under the same identity
         self.connect_wait = float(connect_wait)
-        self._waiting_said = self._fresh = False
+        #: a wait that ran out: later connects (every episode's reset) do not wait again until
+        #: one succeeds, so a server that died mid-run costs each episode seconds, not minutes
+        self._waiting_said = self._fresh = self._gave_up = False
         self.url, self.keys = url, (image_key, wrist_key, state_key, prompt_key)
         self.api_key = api_key or os.environ.get("BENCH_API_KEY") or None
         self.send_size, self.timeout = int(send_size), float(timeout)
@@ -135,20 +165,22 @@ class RemotePolicy(Policy):
 
     def _connect(self) -> None:
         """Connect with bounded exponential backoff; EpisodeError when every try failed. A
-        server that is not up yet (connection refused, HTTP 5xx) is tried for ``connect_wait``
-        seconds in all, at most 5 s apart; other failures get ``retries`` more tries."""
+        server that is not up yet (``_not_up``) is tried for ``connect_wait`` seconds in all, at
+        most 5 s apart (until one such wait has run out; then until a connect succeeds, only
+        ``retries`` more tries); other failures get ``retries`` more tries."""
         from websockets.exceptions import InvalidStatus
 
         last: Exception | None = None
-        start, attempt = time.monotonic(), 0
+        start, attempt, waited = time.monotonic(), 0, False
         while True:
             if attempt:
-                delay = min(5.0, self.backoff * 2 ** (attempt - 1))
-                not_up = isinstance(last, ConnectionRefusedError) or (
-                    isinstance(last, InvalidStatus) and last.response.status_code >= 500)
-                wait_on = not_up and time.monotonic() - start + delay <= self.connect_wait
+                delay = min(5.0, max(0.05, self.backoff * 2 ** min(attempt - 1, 16)))
+                wait_on = (not self._gave_up and _not_up(last)
+                           and time.monotonic() - start + delay <= self.connect_wait)
                 if attempt > self.retries and not wait_on:
+                    self._gave_up = self._gave_up or waited
                     break
+                waited = waited or attempt > self.retries
                 if attempt > self.retries and not self._waiting_said:
                     self._waiting_said = True
                     print(f"note: the policy server at {self.url} is not up yet ({last}); "
@@ -158,7 +190,7 @@ class RemotePolicy(Policy):
             attempt += 1
             try:
                 conn, md = self._connect_once()
-                if self._connected_once and codec.encode(md) != codec.encode(
+                if self._connected_once and _frame_bytes(md) != _frame_bytes(
                         self.server_metadata):  # a frame with arrays has no plain ==
                     conn.close()
                     # every later episode would hit it: the run stops (bench.errors.RunStopped)
@@ -168,7 +200,7 @@ class RemotePolicy(Policy):
                                      "the first one: serve it again and rerun to resume, or pass "
                                      "a new --out")
                 self._conn, self.server_metadata, self._connected_once = conn, md, True
-                self._waiting_said = False  # a later outage is said again
+                self._waiting_said = self._gave_up = False  # a later outage is waited for
                 self._fresh = True  # its first reply may wait for a compile (see act)
                 return
             except InvalidStatus as e:
@@ -221,7 +253,11 @@ class RemotePolicy(Policy):
         # websockets' send has no timeout: a server that stops reading would block it until the
         # episode watchdog; past ``timeout`` the socket is shut down, which ends the send
         conn = self._conn
-        timer = threading.Timer(self.timeout, _shutdown, args=(conn,))
+        # openpi compiles its model on the first call and serve_policy.py does not warm up, so
+        # a connection's first exchange (queued behind other workers' too, and the server reads
+        # nothing while it infers) gets the connect wait, not the per-reply timeout
+        limit = max(self.timeout, self.connect_wait) if self._fresh else self.timeout
+        timer = threading.Timer(limit, _shutdown, args=(conn,))
         timer.daemon = True
         try:
             timer.start()
@@ -229,11 +265,7 @@ class RemotePolicy(Policy):
                 conn.send(frame)
             finally:
                 timer.cancel()
-            # openpi compiles its model on the first call and serve_policy.py does not warm
-            # up, so a connection's first reply (queued behind other workers' too) gets the
-            # connect wait, not the per-reply timeout
-            reply = conn.recv(timeout=max(self.timeout, self.connect_wait) if self._fresh
-                              else self.timeout)
+            reply = conn.recv(timeout=limit)
             self._fresh = False
         except (ConnectionClosed, OSError, TimeoutError) as e:
             self._drop()

@@ -363,3 +363,39 @@ def test_resize_with_pad_is_openpis_on_real_pixels(shape):
     img = np.random.default_rng(0).integers(0, 256, shape, dtype=np.uint8)
     np.testing.assert_array_equal(resize_with_pad(img, 224),
                                   image_tools.resize_with_pad(img, 224, 224))
+
+
+def test_a_wait_that_ran_out_is_not_repeated_until_a_connect_succeeds(capsys):
+    """A server gone for good mid-run: the first reset waits connect_wait, later resets (one per
+    episode left) fail after their tries, not after another wait each."""
+    import time
+
+    port = free_port()
+    srv = scripted_on(port, [])  # metadata, then it closes
+    pol = remote(srv.url, connect_wait=2.0)
+    with pytest.raises(EpisodeError, match="lost connection"):
+        pol.act(env_obs())
+    srv.stop()
+    t0 = time.monotonic()
+    with pytest.raises(EpisodeError, match="cannot connect"):
+        pol.reset(EP)
+    first = time.monotonic() - t0
+    t0 = time.monotonic()
+    with pytest.raises(EpisodeError, match="cannot connect"):
+        pol.reset(EP)
+    assert first >= 1.0 and time.monotonic() - t0 < 0.8  # waited ~2 s; then two quick tries
+    assert capsys.readouterr().err.count("is not up yet") == 1
+    srv = scripted_on(port, [])  # back: connects, and a later outage is waited for again
+    try:
+        pol.reset(EP)
+        assert pol._conn is not None and not pol._gave_up
+    finally:
+        srv.stop()
+
+
+def test_metadata_frames_in_another_key_order_are_the_same_server():
+    from policies.remote import _frame_bytes
+
+    assert _frame_bytes({"a": 1, "b": {"x": np.zeros(2), "y": [1, {"q": 1, "p": 2}]}}) == \
+        _frame_bytes({"b": {"y": [1, {"p": 2, "q": 1}], "x": np.zeros(2)}, "a": 1})
+    assert _frame_bytes({"a": 1}) != _frame_bytes({"a": 2})
