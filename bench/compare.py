@@ -104,8 +104,8 @@ def compare_md(rows: list[dict], a: str, b: str) -> str:
     if unlike:  # a pair is then the same scene, not the same episode
         lines.append(f"**{sum(unlike.values())} of {sum(map(len, ps.values()))} pairs ran under "
                      "different conditions**: " + "; ".join(
-                         f"{n} with {a} at protocol {pa or '?'}, {ma or '?'} steps and {b} at "
-                         f"{pb or '?'}, {mb or '?'} steps"
+                         f"{n} with {a} at protocol {pa}, {ma} steps and {b} at {pb}, {mb} "
+                         "steps"
                          for ((pa, ma), (pb, mb)), n in sorted(unlike.items())) +
                      ". Their difference includes the protocol's, not only the policies'.\n")
     lines.append(f"| group | pairs | left out | {a} (%) | {b} (%) | diff (pp) | 95% CI "

@@ -175,17 +175,17 @@ class RemotePolicy(Policy):
         while True:
             if attempt:
                 delay = min(5.0, max(0.05, self.backoff * 2 ** min(attempt - 1, 16)))
-                wait_on = (not self._gave_up and _not_up(last)
-                           and time.monotonic() - start + delay <= self.connect_wait)
-                if attempt > self.retries and not wait_on:
-                    self._gave_up = self._gave_up or waited
-                    break
-                waited = waited or attempt > self.retries
-                if attempt > self.retries and not self._waiting_said:
-                    self._waiting_said = True
-                    print(f"note: the policy server at {self.url} is not up yet ({last}); "
-                          f"waiting for it up to {self.connect_wait:g} s "
-                          "(policy arg connect_wait)", file=sys.stderr, flush=True)
+                if attempt > self.retries:  # past the quick tries: only waiting is left
+                    if (self._gave_up or not _not_up(last)
+                            or time.monotonic() - start + delay > self.connect_wait):
+                        self._gave_up = self._gave_up or waited
+                        break
+                    if not self._waiting_said:
+                        self._waiting_said = True
+                        print(f"note: the policy server at {self.url} is not up yet ({last}); "
+                              f"waiting for it up to {self.connect_wait:g} s "
+                              "(policy arg connect_wait)", file=sys.stderr, flush=True)
+                    waited = True
                 time.sleep(delay)
             attempt += 1
             try:
@@ -204,7 +204,7 @@ class RemotePolicy(Policy):
                 self._fresh = True  # its first reply may wait for a compile (see act)
                 return
             except InvalidStatus as e:
-                if e.response.status_code >= 500:  # a proxy before a server not up yet: wait
+                if _not_up(e):  # 5xx: a proxy before a server not up yet
                     last = e
                     continue
                 # 401 / 403 etc.: retrying will not help
