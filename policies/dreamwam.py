@@ -11,6 +11,10 @@ Non-obvious behaviours:
   families share one adapter path and one stand-in contract. Joint adapters pass
   ``num_video_frames`` (9 -> 3 latent frames); the uncond adapter does not (upstream still hands
   3 to ``sample_action``, which the uncond model ignores: it prefills the first frame only).
+- The release config's ``evaluation`` block (action_horizon, denoising_steps, video_frames,
+  replan/wait steps, gripper, rand_device) and ``preprocessing.image_size`` are compared with the
+  run's knobs; a difference is refused unless given as a policy arg (``follow_upstream``). Its
+  ``seed`` is not: an unset ``seed`` means the run's seed, 42 for the first, as released.
 - Defaults: ``checkpoints/dreamwam_joint.pt`` / ``checkpoints/dreamwam_uncond.pt`` (cwd, then the
   DreamWAM checkout) and the checkout's ``configs/libero_stats.json``.
 """
@@ -25,6 +29,22 @@ from policies.wam import WamPolicy
 INSTALL = "git clone https://github.com/hustvl/DreamWAM && cd DreamWAM && pip install -e ."
 WEIGHTS = ("hf download hustvl/DreamWAM dreamwam_joint.pt dreamwam_uncond.pt --local-dir "
            "checkpoints (and Wan2.2-TI2V-5B in pretrained/Wan2.2-TI2V-5B/)")
+
+
+def upstream_settings(config, joint: bool) -> dict:
+    """What upstream's ``DreamWAMPolicy`` takes from the release config (its ``evaluation`` and
+    ``preprocessing`` mappings), by WamConfig field; None where the config sets nothing.
+    The noise seed is left out: ``seed`` unset means the run's seed (42 for the first)."""
+    ev = dict(getattr(config, "evaluation", None) or {})
+    pre = dict(getattr(config, "preprocessing", None) or {})
+    keys = {"horizon": "action_horizon", "num_inference_steps": "denoising_steps",
+            "replan_steps": "replan_steps", "wait_steps": "wait_steps",
+            "binarize_gripper": "binarize_gripper", "rand_device": "rand_device"}
+    if joint:  # the uncond model ignores the video frames
+        keys["num_video_frames"] = "video_frames"
+    out = {f: (f"evaluation.{k}", ev.get(k)) for f, k in keys.items()}
+    out["crop_size"] = ("preprocessing.image_size", pre.get("image_size"))
+    return out
 
 
 class DreamWAMRunner:
@@ -78,7 +98,9 @@ class DreamWAMPolicy(WamPolicy):
         self.checkpoint_path = str(ckpt)
         self.use_stats(str(self._find(self.cfg.stats or "configs/libero_stats.json", root)),
                         " (DreamWAM's configs/libero_stats.json)")
-        config = load_release_config(self.cfg.upstream_config or f"configs/{self.release}.yaml")
+        source = self.cfg.upstream_config or f"configs/{self.release}.yaml"
+        config = load_release_config(source)
+        self.follow_upstream(source, upstream_settings(config, self.joint))
         pre = config.preprocessing
         for key in ("wan_vae_checkpoint", "wan_text_checkpoint"):
             p = Path(pre[key])

@@ -11,10 +11,18 @@ Non-obvious behaviours:
   name) or ``dataset_stats.json`` in one of its first four parent directories (upstream's rule).
 - No official Fast-WAM-Joint checkpoint exists: ``fastwam_joint`` needs ``--checkpoint``.
 - ``model_factory=module:attr`` replaces the upstream loader (tests use a tiny stand-in).
+- The composed config is read as upstream's eval reads it (``upstream_settings``): chunk
+  ``EVALUATION.action_horizon`` or ``data.train.num_frames - 1``, denoising steps, video frames
+  ``(num_frames - 1) // action_video_freq_ratio + 1``, crop, replan, wait, gripper, noise device.
+  A value the run would not use is refused unless given as a policy arg (``follow_upstream``);
+  keys with no knob here (``FIXED``: guidance, sigma shift, ensembling, vertical stacking) are
+  refused when they differ. ``sim_libero.yaml`` lists ``_self_`` after the task, so its own
+  ``EVALUATION`` block wins over a task's, as upstream composes it.
 """
 
 from __future__ import annotations
 
+import inspect
 from pathlib import Path
 
 from bench.errors import BenchError, DependencyNotInstalled
@@ -33,6 +41,61 @@ def default_stats(checkpoint: Path) -> Path | None:
         if (parent / "dataset_stats.json").is_file():
             return parent / "dataset_stats.json"
     return None
+
+
+# what this adapter runs for the config keys it has no knob for (upstream's eval defaults)
+FIXED = {"EVALUATION.sigma_shift": None, "EVALUATION.text_cfg_scale": 1.0,
+         "EVALUATION.negative_prompt": "", "EVALUATION.tiled": False,
+         "EVALUATION.use_action_ensembler": False, "EVALUATION.env_num": 1,
+         "data.train.concat_multi_camera": "horizontal",
+         "data.train.processor.num_output_cameras": 2}
+
+
+def _at(cfg, dotted: str, default=None):
+    node = cfg
+    for part in dotted.split("."):
+        try:
+            node = node[part]
+        except (KeyError, IndexError, TypeError):
+            return default
+        if node is None:
+            return default
+    return node
+
+
+def upstream_settings(cfg, joint: bool) -> tuple[dict, list[str]]:
+    """What upstream's ``eval_libero_single.py`` takes from the composed config ``cfg``, with
+    its defaults where a key is missing: ({WamConfig field: (key, value)}, the settings this
+    adapter cannot run, each as "key=value (it runs ...)")."""
+    frames = _at(cfg, "data.train.num_frames")
+    horizon = _at(cfg, "EVALUATION.action_horizon")
+    steps = _at(cfg, "EVALUATION.num_inference_steps")
+    out = {
+        "horizon": ("EVALUATION.action_horizon", int(horizon)) if horizon is not None else
+        ("data.train.num_frames-1", None if frames is None else int(frames) - 1),
+        "num_inference_steps": ("EVALUATION.num_inference_steps", int(steps)) if steps is not None
+        else ("eval_num_inference_steps", int(_at(cfg, "eval_num_inference_steps", 20))),
+        "replan_steps": ("EVALUATION.replan_steps", int(_at(cfg, "EVALUATION.replan_steps", 5))),
+        "wait_steps": ("EVALUATION.num_steps_wait", int(_at(cfg, "EVALUATION.num_steps_wait", 5))),
+        "binarize_gripper": ("EVALUATION.binarize_gripper",
+                             bool(_at(cfg, "EVALUATION.binarize_gripper", False))),
+        "rand_device": ("EVALUATION.rand_device", str(_at(cfg, "EVALUATION.rand_device", "cpu"))),
+        "stats": ("EVALUATION.dataset_stats_path", _at(cfg, "EVALUATION.dataset_stats_path")),
+    }
+    ratio = _at(cfg, "data.train.action_video_freq_ratio")
+    if joint and frames is not None and ratio:
+        out["num_video_frames"] = ("(data.train.num_frames-1)//action_video_freq_ratio+1",
+                                   (int(frames) - 1) // int(ratio) + 1)
+    shapes = [list(_at(im, "shape", [])) for im in (_at(cfg, "data.train.shape_meta.images") or [])]
+    sizes = {tuple(sh[1:]) for sh in shapes[:2] if len(sh) == 3}
+    if len(sizes) == 1 and len(next(iter(sizes))) == 2 and len(set(next(iter(sizes)))) == 1:
+        out["crop_size"] = ("data.train.shape_meta.images[].shape", int(next(iter(sizes))[0]))
+    odd = [f"{k}={v!r} (it runs {FIXED[k]!r})" for k in FIXED
+           if (v := _at(cfg, k, FIXED[k])) != FIXED[k]]
+    if "crop_size" not in out:
+        odd.append(f"data.train.shape_meta.images[].shape={shapes[:2]} (it runs two square "
+                   "images of one size)")
+    return out, odd
 
 
 class FastWAMPolicy(WamPolicy):
@@ -79,7 +142,21 @@ class FastWAMPolicy(WamPolicy):
                      "model.action_dit_pretrained_path=null"]
         with initialize_config_dir(config_dir=str(config_dir), version_base=None):
             cfg = compose(config_name="sim_libero", overrides=overrides)
+        source = f"{config_dir}/sim_libero.yaml with task={overrides[0].split('=', 1)[1]}"
+        settings, odd = upstream_settings(cfg, self.joint)
+        if odd:
+            raise BenchError(f"{self.name}: {source} sets what this adapter does not run: "
+                             + "; ".join(odd))
+        self.follow_upstream(source, settings)
         model = instantiate(cfg.model, model_dtype=self.dtype, device=self.cfg.device)
+        # upstream's eval passes num_video_frames where infer_action takes it: a joint model
+        video = "num_video_frames" in inspect.signature(model.infer_action).parameters
+        if video != self.joint:
+            other = "fastwam" if self.joint else "fastwam_joint"
+            raise BenchError(f"{self.name}: {source} builds {type(model).__name__}, whose "
+                             f"infer_action {'takes' if video else 'has no'} num_video_frames "
+                             f"(a{' joint' if video else 'n uncond'} model); use --policy {other}"
+                             f" or a {'joint' if self.joint else 'uncond'} task")
         model.load_checkpoint(str(ckpt))
         return model.to(self.cfg.device).eval()
 

@@ -20,6 +20,11 @@ Non-obvious behaviours:
   ``bench run --wait-steps/--replan-steps/--max-steps`` change them, and the policy args
   ``replan_steps`` and ``wait_steps`` are the same knobs (``protocol_overrides`` hands them to
   the runner; the flags win), so what the manifest records is what runs.
+- The upstream config (Fast-WAM's hydra task, DreamWAM's release yaml) is read for the knobs it
+  sets (horizon, denoising steps, video frames, crop, replan, wait, gripper, noise device). A
+  knob it sets otherwise than this run would is refused in one line unless the policy arg was
+  given (``follow_upstream``): the run never silently overrides a user's config, and what the
+  manifest records stays what runs.
 """
 
 from __future__ import annotations
@@ -303,6 +308,7 @@ class WamPolicy(Policy):
 
     def __init__(self, **config: Any):
         self.cfg = WamConfig.from_kwargs(config)
+        self.given = frozenset(config)  # the args the user set (they win over upstream's config)
         super().__init__(**{k: v for k, v in dataclasses.asdict(self.cfg).items()
                             if v is not None})
         try:
@@ -329,6 +335,25 @@ class WamPolicy(Policy):
 
     def call_model(self, prompt: str, image, proprio, seed: int):
         raise NotImplementedError
+
+    def follow_upstream(self, source: str, settings: dict[str, tuple[str, Any]]) -> None:
+        """Refuse a run whose knobs differ from what the upstream config ``source`` sets.
+        ``settings``: WamConfig field -> (the config's key, its value; None where it sets none).
+        A field given as a policy arg is the user's choice and is not compared."""
+        diff = []
+        for field, (key, value) in settings.items():
+            if value is None or field in self.given:
+                continue
+            ours = getattr(self.cfg, field)
+            if value != ours:
+                diff.append((field, key, value, ours))
+        if diff:
+            sets = ", ".join(f"{key}={v}" for _, key, v, _ in diff)
+            follow = ",".join(f"{f}={v}" for f, _, v, _ in diff)
+            keep = ",".join(f"{f}={o}" for f, _, _, o in diff)
+            raise BenchError(f"{self.name}: {source} sets {sets}, but this run would use "
+                             f"{keep} (the paper's); pass --policy-arg {follow} to follow it, or "
+                             f"--policy-arg {keep} to keep the paper's")
 
     def check_device(self) -> None:
         if self.cfg.device.startswith("cuda") and not self.torch.cuda.is_available():
