@@ -76,7 +76,7 @@ def paired(rows: list[dict], a: str, b: str):
                                                                  seen[b].get(key))):
                 provisional.add(g)
             continue
-        out[g].append((int(ra["success"]), int(rb["success"]), scene_of(ra)))
+        out[g].append((int(ra["success"]), int(rb["success"]), scene_of(ra), int(ra["seed"])))
         ca, cb = (tuple(r.get(k) or "" for k in ("protocol", "max_steps")) for r in (ra, rb))
         if ca != cb:
             unlike[(ca, cb)] += 1
@@ -122,27 +122,33 @@ def compare_md(rows: list[dict], a: str, b: str) -> str:
             out, mark = excluded[g], PARTIAL if g in provisional else ""
             g = g[1] if len({t for t, _ in ps}) == 1 else f"{g[0]}: {g[1]}"
         xa, xb = [p[0] for p in pr], [p[1] for p in pr]
-        d, lo, hi = stats.paired_bootstrap(xa, xb, clusters=[p[2] for p in pr])
-        wa = sum(1 for x, y, _ in pr if x > y)
-        wb = sum(1 for x, y, _ in pr if y > x)
-        lines.append(f"| {g}{mark} | {len(pr)} | {out} | {100 * stats.mean(xa):.1f} | "
-                     f"{100 * stats.mean(xb):.1f} | {100 * d:+.1f} | "
+        # a group's rates average its seeds, as the report's cells do; all (pooled) pools them,
+        # as the report's Pooled column does
+        seeds = None if pr is allp else [p[3] for p in pr]
+        d, lo, hi = stats.paired_bootstrap(xa, xb, clusters=[p[2] for p in pr], seeds=seeds)
+        wa = sum(1 for p in pr if p[0] > p[1])
+        wb = sum(1 for p in pr if p[1] > p[0])
+        lines.append(f"| {g}{mark} | {len(pr)} | {out} | {100 * stats.seed_mean(xa, seeds):.1f} | "
+                     f"{100 * stats.seed_mean(xb, seeds):.1f} | {100 * d:+.1f} | "
                      f"{_interval(lo, hi, [pr])} | {stats.mcnemar_p(wb, wa):.3g} | {wa} | {wb} |")
     for table, cols in AVERAGED.items():  # one mean per benchmark, over its Avg.'s columns
         groups = [ps[(table, c)] for c in cols if (table, c) in ps]
         if len(groups) < 2:
             continue
         d, lo, hi = stats.stratified_bootstrap(groups)
-        ma = stats.mean(stats.mean(p[0] for p in g) for g in groups)
-        mb = stats.mean(stats.mean(p[1] for p in g) for g in groups)
+        ma, mb = (stats.mean(stats.seed_mean([p[i] for p in g], [p[3] for p in g])
+                             for g in groups) for i in (0, 1))
         n = sum(map(len, groups))
         out = sum(excluded[(table, c)] for c in cols if (table, c) in ps)
         mark = PARTIAL if any((table, c) in provisional for c in cols if (table, c) in ps) else ""
         lines.append(f"| {table}: mean over the {len(groups)} groups (unweighted, as Avg.){mark} "
                      f"| {n} | {out} | {100 * ma:.1f} | {100 * mb:.1f} | {100 * d:+.1f} | "
                      f"{_interval(lo, hi, groups)} (resampled within groups) | - | - | - |")
-    lines.append("\nIntervals resample scenes, a scene's seeds together (they are not "
-                 "independent draws); McNemar's p counts each pair as independent.")
+    lines.append("\nA group's rates and difference are means over seeds of each seed's paired "
+                 "rate, as the report's cells average seeds (the pooled rate where every seed "
+                 "has the same pairs); all (pooled) pools every pair. Intervals resample scenes, "
+                 "a scene's seeds together (they are not independent draws); McNemar's p counts "
+                 "each pair as independent.")
     lines.append("Left out: scenes with an ok row on one side only (not run by the other, or "
                  "an error row there); they are in no pair.")
     unpaired = sorted(g for g in excluded if g not in ps)

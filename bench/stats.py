@@ -31,54 +31,109 @@ def std(xs):
     return math.sqrt(sum((x - m) ** 2 for x in xs) / (len(xs) - 1))
 
 
-def _units(d: list[int], clusters=None) -> list[tuple[int, int]]:
-    """(sum of differences, pairs) per resampling unit: each pair, or each cluster of pairs."""
+def seed_mean(xs, seeds=None) -> float:
+    """The mean over seeds of each seed's mean (a report cell's rate), or the plain mean without
+    ``seeds`` (a label per value); the two agree when every seed has as many values."""
+    xs = list(xs)
+    if seeds is None:
+        return mean(xs)
+    by: dict = {}
+    for x, s in zip(xs, seeds, strict=True):
+        t, n = by.get(s, (0, 0))
+        by[s] = (t + x, n + 1)
+    return mean(t / n for t, n in by.values())
+
+
+def _units(d: list[int], clusters=None, seeds=None) -> list[tuple]:
+    """(sum of differences, pairs) per resampling unit: each pair, or each cluster of pairs;
+    with ``seeds`` (several labels), per unit one such (sum, pairs) per seed."""
     if clusters is None:
-        return [(x, 1) for x in d]
+        clusters = range(len(d))
     clusters = list(clusters)
     if len(clusters) != len(d):
         raise ValueError(f"{len(clusters)} cluster labels for {len(d)} pairs")
-    agg: dict = {}
-    for x, c in zip(d, clusters):
-        s, n = agg.get(c, (0, 0))
-        agg[c] = (s + x, n + 1)
-    return list(agg.values())
+    if seeds is None:
+        agg: dict = {}
+        for x, c in zip(d, clusters):
+            s, n = agg.get(c, (0, 0))
+            agg[c] = (s + x, n + 1)
+        return list(agg.values())
+    order = {s: i for i, s in enumerate(sorted(set(seeds), key=str))}
+    per: dict = {}
+    for x, c, s in zip(d, clusters, seeds, strict=True):
+        u = per.setdefault(c, [[0, 0] for _ in order])
+        u[order[s]][0] += x
+        u[order[s]][1] += 1
+    if all(len({n for _, n in u}) == 1 for u in per.values()):
+        # each unit holds as many pairs of every seed: the mean over seeds is the pooled mean,
+        # in every resample too, so the faster pooled units give the same numbers
+        return [(sum(s for s, _ in u), sum(n for _, n in u)) for u in per.values()]
+    return [tuple(map(tuple, u)) for u in per.values()]
 
 
-def _resample(units: list[tuple[int, int]], rng: random.Random) -> float:
-    m, s, n = len(units), 0, 0
-    for _ in range(m):
-        us, un = units[rng.randrange(m)]
-        s, n = s + us, n + un
-    return s / n
+def _value(units: list[tuple]) -> float:
+    """The statistic of a set of units: the pooled mean, or the mean over seeds of each seed's
+    mean where the units are per seed."""
+    if not units or not isinstance(units[0][0], tuple):
+        return sum(s for s, _ in units) / sum(n for _, n in units)
+    tot = [[0, 0] for _ in units[0]]
+    for u in units:
+        for t, (s, n) in zip(tot, u):
+            t[0] += s
+            t[1] += n
+    return mean(s / n for s, n in tot if n)
+
+
+def _resample(units: list[tuple], rng: random.Random) -> float:
+    m = len(units)
+    if not isinstance(units[0][0], tuple):  # one pooled (sum, n) per unit
+        s, n = 0, 0
+        for _ in range(m):
+            us, un = units[rng.randrange(m)]
+            s, n = s + us, n + un
+        return s / n
+    pick = [rng.randrange(m) for _ in range(m)]
+    out = []
+    for j in range(len(units[0])):  # per seed: its sums over the drawn units
+        n = sum(units[i][j][1] for i in pick)
+        if n:
+            out.append(sum(units[i][j][0] for i in pick) / n)
+    return mean(out)
+
+
+def _one_seed(seeds):
+    return None if seeds is None or len(set(seeds)) < 2 else list(seeds)
 
 
 def paired_bootstrap(a: list[int], b: list[int], n_boot: int = 2000, seed: int = 0,
-                     clusters=None):
+                     clusters=None, seeds=None):
     """Difference mean(a) - mean(b) over paired outcomes with a 95% percentile interval. With
     ``clusters`` (a label per pair) whole clusters are resampled, not pairs: the pairs of one
-    scene under several seeds are not independent draws."""
+    scene under several seeds are not independent draws. With ``seeds`` (a run seed per pair)
+    the difference is the mean over seeds of each seed's, as a report cell averages seeds."""
     n = len(a)
     if n == 0:
         return (float("nan"), float("nan"), float("nan"))
     d = [x - y for x, y in zip(a, b)]
-    units = _units(d, clusters)
+    units = _units(d, clusters, _one_seed(seeds))
     rng = random.Random(seed)
     boots = sorted(_resample(units, rng) for _ in range(n_boot))
-    return (sum(d) / n, boots[int(0.025 * n_boot)], boots[int(0.975 * n_boot) - 1])
+    return (_value(units), boots[int(0.025 * n_boot)], boots[int(0.975 * n_boot) - 1])
 
 
 def stratified_bootstrap(groups: list[list[tuple]], n_boot: int = 2000, seed: int = 0):
     """The unweighted mean over groups of each group's paired difference, with a 95% percentile
     interval from resampling within each group (each keeps its number of units). A pair is
-    (a, b), or (a, b, cluster) to resample clusters of pairs as ``paired_bootstrap`` does."""
+    (a, b), or (a, b, cluster) to resample clusters of pairs as ``paired_bootstrap`` does, or
+    (a, b, cluster, seed) to weight each group's seeds equally as well."""
     groups = [g for g in groups if g]
     if not groups:
         return (float("nan"), float("nan"), float("nan"))
-    units = [_units([p[0] - p[1] for p in g], [p[2] for p in g] if len(g[0]) > 2 else None)
+    units = [_units([p[0] - p[1] for p in g], [p[2] for p in g] if len(g[0]) > 2 else None,
+                    _one_seed([p[3] for p in g]) if len(g[0]) > 3 else None)
              for g in groups]
     rng = random.Random(seed)
-    est = sum(sum(s for s, _ in u) / sum(n for _, n in u) for u in units) / len(units)
+    est = sum(_value(u) for u in units) / len(units)
     boots = sorted(sum(_resample(u, rng) for u in units) / len(units) for _ in range(n_boot))
     return (est, boots[int(0.025 * n_boot)], boots[int(0.975 * n_boot) - 1])
 

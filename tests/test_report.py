@@ -637,3 +637,39 @@ def test_compare_pairs_a_scene_across_seeds_as_one_unit(tmp_path):
     one = [r for r in rows if r["init_state"] == "0"]
     assert "| camera\u2020 | 2 | 0 | 100.0 | 0.0 | +100.0 | - (one scene) |" in report.render(
         [write(tmp_path, one, "one")], compare=("A", "B"))
+
+
+def test_compare_weights_seeds_as_the_report_does(tmp_path):
+    """Seed 42 ran four scenes, seed 43 two of them (a shorter run). The report's cell is the
+    mean of the per-seed rates, and so is compare's: A 42: 4/4, 43: 0/2 -> 50.0 (pooled 66.7);
+    B 0 everywhere. Its Avg. difference over two dimensions is the mean of the two cells'."""
+    rows = []
+    for dim, a42, a43 in (("camera", [1, 1, 1, 1], [0, 0]), ("noise", [1, 0, 0, 0], [1, 1])):
+        for seed, xs in ((42, a42), (43, a43)):
+            for i, x in enumerate(xs):
+                for pol, s in (("A", x), ("B", 0)):
+                    r = row(pol, "libero_goal", seed, s, dimension=dim, plus=True)
+                    r.update(scene_key=f"{dim}{i}-{seed}", init_state=str(i))
+                    rows.append(r)
+    d = write(tmp_path, rows)
+    md = report.render([d], compare=("A", "B"))
+    t = next(t for t in report.build_tables(report.load([d])) if t.title == "LIBERO-Plus")
+    label = next(p for p in t.policies() if p.startswith("A"))
+    assert t.cell(label, "camera") == pytest.approx(0.5)
+    assert t.cell(label, "noise") == pytest.approx(0.625)
+    assert "| camera\u2020 | 6 | 0 | 50.0 | 0.0 | +50.0 |" in md
+    assert "| noise\u2020 | 6 | 0 | 62.5 | 0.0 | +62.5 |" in md
+    assert "as Avg.)\u2020 | 12 | 0 | 56.2 | 0.0 | +56.2 |" in md  # (50 + 62.5) / 2
+    assert "| all (pooled)\u2020 | 12 | 0 | 58.3 | 0.0 | +58.3 |" in md  # 7 / 12, pooled
+    # the interval resamples scenes and averages each resample's seeds the same way
+    a = [1, 1, 1, 1, 0, 0]
+    seeds = [42] * 4 + [43] * 2
+    clusters = [0, 1, 2, 3, 0, 1]
+    est, lo, hi = stats.paired_bootstrap(a, [0] * 6, clusters=clusters, seeds=seeds)
+    assert est == pytest.approx(0.5) and lo <= 0.5 <= hi
+    assert stats.paired_bootstrap(a, [0] * 6, clusters=clusters)[0] == pytest.approx(4 / 6)
+    assert stats.seed_mean(a, seeds) == pytest.approx(0.5)
+    # every scene under both seeds: the same numbers as pooling, interval included
+    even = [1, 0, 1, 1, 0, 0]
+    assert stats.paired_bootstrap(even, [0] * 6, clusters=[0, 1, 2] * 2, seeds=[42] * 3 + [43] * 3) \
+        == stats.paired_bootstrap(even, [0] * 6, clusters=[0, 1, 2] * 2)
