@@ -298,6 +298,8 @@ class Table:
         #: cover[label][column][seed] = the episodes (seed aside) the seed's ok rows are of
         self.cover = collections.defaultdict(
             lambda: collections.defaultdict(lambda: collections.defaultdict(set)))
+        #: outcomes[label][column] = (success, scene, seed) per ok row (the detail's interval)
+        self.outcomes = collections.defaultdict(lambda: collections.defaultdict(list))
 
     def add(self, row: dict, column: str, label: str | None = None) -> None:
         pol = label or label_of(row)
@@ -314,9 +316,10 @@ class Table:
             return
         # the episodes a seed's rate is over: its ok rows only, so a seed whose rows are all
         # (or partly) errors reads as covering other episodes, not as a like-for-like seed
-        self.cover[pol][column][int(row["seed"])].add(
-            tuple(row.get(k) for k in ("suite", "task_suite", "task_id", "task_name",
-                                       "init_state")))
+        scene = tuple(row.get(k) for k in ("suite", "task_suite", "task_id", "task_name",
+                                           "init_state"))
+        self.cover[pol][column][int(row["seed"])].add(scene)
+        self.outcomes[pol][column].append((int(row["success"]), scene, int(row["seed"])))
         c = self.counts[pol][column][int(row["seed"])]
         c[0] += int(row["success"])
         c[1] += 1
@@ -564,8 +567,9 @@ def markdown(tables: list[Table], detail: bool) -> str:
 
 def detail_md(t: Table) -> str:
     lines = [f"#### {t.title}: detail", "| Policy | Column | per-seed (%) | std across seeds | "
-             "successes / n, all seeds | Wilson 95% of the pooled k/n | errors |",
-             "|---|---|---|---|---|---|---|"]
+             "successes / n, all seeds | Wilson 95% of the pooled k/n | 95% CI of the cell, "
+             "scenes resampled | errors |",
+             "|---|---|---|---|---|---|---|---|"]
     for pol in t.policies():
         for col in t.shown():
             seeds = t.counts[pol].get(col, {})
@@ -578,8 +582,12 @@ def detail_md(t: Table) -> str:
             n = sum(v[1] for v in seeds.values())
             lo, hi = stats.wilson(k, n)
             sd = f"{100 * stats.std(rates):.2f}" if len(rates) > 1 else "- (one seed)"
+            oc = t.outcomes[pol].get(col, [])
+            ci = stats.cell_interval(*zip(*oc)) if oc else None
+            ci = ("- (one scene)" if oc else "-") if ci is None else \
+                f"{100 * ci[0]:.1f}-{100 * ci[1]:.1f}"
             lines.append(f"| {pol} | {t.names.get(col, col)} | {per or '-'} | {sd} | {k} / {n} | "
-                         f"{'-' if not n else f'{100 * lo:.1f}-{100 * hi:.1f}'} | "
+                         f"{'-' if not n else f'{100 * lo:.1f}-{100 * hi:.1f}'} | {ci} | "
                          f"{t.errors[pol][col]} |")
     return "\n".join(lines) + "\n"
 

@@ -1,4 +1,4 @@
-"""Small, exact statistics for success rates (pure functions, no numpy needed)."""
+"""Small, exact statistics for success rates (pure functions; numpy only in ``cell_interval``)."""
 
 from __future__ import annotations
 
@@ -136,6 +136,33 @@ def stratified_bootstrap(groups: list[list[tuple]], n_boot: int = 2000, seed: in
     est = sum(_value(u) for u in units) / len(units)
     boots = sorted(sum(_resample(u, rng) for u in units) / len(units) for _ in range(n_boot))
     return (est, boots[int(0.025 * n_boot)], boots[int(0.975 * n_boot) - 1])
+
+
+def cell_interval(xs, clusters, seeds, n_boot: int = 2000, seed: int = 0):
+    """95% percentile interval of a report cell's rate (the mean over seeds of each seed's
+    rate) from resampling clusters (scenes), a scene's seeds together; None with fewer than two
+    clusters. Vectorised (numpy): a LIBERO-Plus dimension has ~1,400 scenes."""
+    import numpy as np
+
+    units = _units(list(xs), clusters, _one_seed(seeds))
+    m = len(units)
+    if m < 2:
+        return None
+    rng = np.random.default_rng(seed)
+    per_seed = isinstance(units[0][0], tuple)
+    arr = np.array(units, dtype=np.int64)  # (m, 2) pooled, or (m, seeds, 2)
+    boots = []
+    for start in range(0, n_boot, 200):
+        idx = rng.integers(0, m, size=(min(200, n_boot - start), m))
+        tot = arr[idx].sum(axis=1)  # (b, 2) or (b, seeds, 2)
+        if per_seed:
+            with np.errstate(invalid="ignore", divide="ignore"):
+                rates = tot[..., 0] / tot[..., 1]
+            boots.append(np.nanmean(rates, axis=1))
+        else:
+            boots.append(tot[:, 0] / tot[:, 1])
+    b = np.sort(np.concatenate(boots))
+    return float(b[int(0.025 * n_boot)]), float(b[int(0.975 * n_boot) - 1])
 
 
 def mcnemar_p(b_only: int, a_only: int) -> float:

@@ -203,7 +203,41 @@ def test_detail_says_what_the_interval_is_and_has_no_std_for_one_seed(tmp_path):
     rows = [row("p", "libero_goal", 42, int(i < 5)) for i in range(20)]
     md = report.render([write(tmp_path, rows)], detail=True)
     assert "Wilson 95% of the pooled k/n" in md
-    assert "| p | Goal | s42: 25.0 (5/20) | - (one seed) | 5 / 20 | 11.2-46.9 | 0 |" in md
+    assert "| p | Goal | s42: 25.0 (5/20) | - (one seed) | 5 / 20 | 11.2-46.9 | - (one scene) | 0 |" \
+        in md
+
+
+def test_detail_interval_resamples_scenes_with_their_seeds(tmp_path):
+    """Ten scenes under two seeds whose outcomes agree per scene (as a fixed noise seed makes
+    them): 20 episodes but ten independent units. The cell's interval resamples scenes, so it
+    is the interval of 5/10 scenes, wider than the Wilson interval of the pooled 10/20; with
+    the seeds' outcomes independent it narrows."""
+    def rows_of(flip):
+        out = []
+        for seed in (42, 43):
+            for i in range(10):
+                s = int(i < 5) if not (flip and seed == 43) else int(i % 2 == 0)
+                r = row("p", "libero_goal", seed, s)
+                r["init_state"] = str(i)
+                out.append(r)
+        return out
+    md = report.render([write(tmp_path, rows_of(False), "same")], detail=True)
+    line = next(ln for ln in md.splitlines() if ln.startswith("| p | Goal |"))
+    cells = [c.strip() for c in line.split("|")]
+    assert cells[5] == "10 / 20" and cells[6] == "29.9-70.1"  # Wilson, pooled
+    lo, hi = map(float, cells[7].split("-"))
+    assert lo <= 20.0 and hi >= 80.0  # five of ten scenes: about 20-80
+    est_lo, est_hi = stats.cell_interval([x for x in (1,) * 5 + (0,) * 5] * 2,
+                                         list(range(10)) * 2, [42] * 10 + [43] * 10)
+    assert (100 * est_lo, 100 * est_hi) == pytest.approx((lo, hi), abs=0.051)
+    md2 = report.render([write(tmp_path, rows_of(True), "apart")], detail=True)
+    line2 = next(ln for ln in md2.splitlines() if ln.startswith("| p | Goal |"))
+    lo2, hi2 = map(float, line2.split("|")[7].split("-"))
+    assert hi2 - lo2 < hi - lo
+    # unequal seeds: the interval is of the mean over seeds, which the cell shows
+    r = [(1, 0, 42), (1, 1, 42), (1, 2, 42), (1, 3, 42), (0, 0, 43), (0, 1, 43)]
+    lo3, hi3 = stats.cell_interval(*zip(*r))
+    assert lo3 <= 0.5 <= hi3 and hi3 <= 1.0
 
 
 @pytest.mark.parametrize("content, match", [
