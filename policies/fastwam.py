@@ -80,7 +80,6 @@ def upstream_settings(cfg, joint: bool) -> tuple[dict, list[str]]:
         "binarize_gripper": ("EVALUATION.binarize_gripper",
                              bool(_at(cfg, "EVALUATION.binarize_gripper", False))),
         "rand_device": ("EVALUATION.rand_device", str(_at(cfg, "EVALUATION.rand_device", "cpu"))),
-        "stats": ("EVALUATION.dataset_stats_path", _at(cfg, "EVALUATION.dataset_stats_path")),
     }
     ratio = _at(cfg, "data.train.action_video_freq_ratio")
     if joint and frames is not None and ratio:
@@ -92,6 +91,10 @@ def upstream_settings(cfg, joint: bool) -> tuple[dict, list[str]]:
         out["crop_size"] = ("data.train.shape_meta.images[].shape", int(next(iter(sizes))[0]))
     odd = [f"{k}={v!r} (it runs {FIXED[k]!r})" for k in FIXED
            if (v := _at(cfg, k, FIXED[k])) != FIXED[k]]
+    stats = _at(cfg, "EVALUATION.dataset_stats_path")
+    if stats is not None:  # upstream reads these stats first; --stats names a file here
+        odd.append(f"EVALUATION.dataset_stats_path={str(stats)!r} (pass --stats {stats} to use "
+                   "it: the adapter reads only the file --stats names, or the checkpoint's)")
     if "crop_size" not in out:
         odd.append(f"data.train.shape_meta.images[].shape={shapes[:2]} (it runs two square "
                    "images of one size)")
@@ -144,6 +147,8 @@ class FastWAMPolicy(WamPolicy):
             cfg = compose(config_name="sim_libero", overrides=overrides)
         source = f"{config_dir}/sim_libero.yaml with task={overrides[0].split('=', 1)[1]}"
         settings, odd = upstream_settings(cfg, self.joint)
+        if "stats" in self.given:  # the user named the stats file: the config's is not asked for
+            odd = [o for o in odd if not o.startswith("EVALUATION.dataset_stats_path=")]
         if odd:
             raise BenchError(f"{self.name}: {source} sets what this adapter does not run: "
                              + "; ".join(odd))

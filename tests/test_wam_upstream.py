@@ -180,3 +180,30 @@ def test_dreamwam_follows_or_refuses_the_release_config(upstream, tmp_path):
     call = dreamwam.CALLS[-1]
     assert call["action_horizon"] == 16 and call["num_steps"] == 4
     assert call["num_video_latent_frames"] == 5
+
+
+def test_fastwam_settings_read_as_upstream_reads_them():
+    """``upstream_settings`` on plain mappings: upstream's defaults where a key is missing, and
+    what a user's edited sim_libero.yaml may set that the adapter has no knob for."""
+    from policies.fastwam import upstream_settings
+
+    images = [{"shape": [3, 224, 224]}, {"shape": [3, 224, 224]}]
+    cfg = {"data": {"train": {"num_frames": 33, "action_video_freq_ratio": 4,
+                              "shape_meta": {"images": images}}}}
+    settings, odd = upstream_settings(cfg, joint=True)
+    assert odd == []
+    assert {f: v for f, (_, v) in settings.items()} == {
+        "horizon": 32, "num_inference_steps": 20, "replan_steps": 5, "wait_steps": 5,
+        "binarize_gripper": False, "rand_device": "cpu", "num_video_frames": 9, "crop_size": 224}
+    cfg["EVALUATION"] = {"action_horizon": 24, "dataset_stats_path": "/data/s.json",
+                         "text_cfg_scale": 2.0}
+    cfg["data"]["train"]["shape_meta"]["images"] = [{"shape": [3, 224, 224]},
+                                                    {"shape": [3, 128, 128]}]
+    settings, odd = upstream_settings(cfg, joint=False)
+    assert settings["horizon"] == ("EVALUATION.action_horizon", 24)
+    assert "crop_size" not in settings and "num_video_frames" not in settings
+    assert odd == ["EVALUATION.text_cfg_scale=2.0 (it runs 1.0)",
+                   "EVALUATION.dataset_stats_path='/data/s.json' (pass --stats /data/s.json to "
+                   "use it: the adapter reads only the file --stats names, or the checkpoint's)",
+                   "data.train.shape_meta.images[].shape=[[3, 224, 224], [3, 128, 128]] (it runs "
+                   "two square images of one size)"]
