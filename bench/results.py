@@ -139,16 +139,21 @@ def read_rows(path: Path, log=None) -> list[dict]:
     if not path.is_file():
         return []
     try:
-        with open(path, newline="", encoding="utf-8") as f:
-            text = f.read()
-    except UnicodeDecodeError as e:
-        raise BenchError(f"{path} is not a UTF-8 episodes file (byte {e.start}); point at a run "
-                         "dir written by `bench run`") from None
-    if text and not text.endswith("\n"):
-        text = text[: text.rfind("\n") + 1]
+        with open(path, "rb") as f:
+            data = f.read()
+    except OSError as e:
+        raise BenchError(f"{path} cannot be read ({e.strerror}); give this user read access "
+                         "or leave the run dir out") from None
+    if data and not data.endswith(b"\n"):  # cut before decoding: the cut may split a character
+        data = data[: data.rfind(b"\n") + 1]
         if log:
             log(f"note: {path} ends in a partial line (a run writing it now, or one killed "
                 "mid-write: resuming that run moves it aside); it is not counted")
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise BenchError(f"{path} is not a UTF-8 episodes file (byte {e.start}); point at a run "
+                         "dir written by `bench run`") from None
     reader = csv.DictReader(io.StringIO(text))
     if reader.fieldnames is None:
         return []
@@ -347,7 +352,8 @@ class RunDir:
             except (json.JSONDecodeError, UnicodeDecodeError):
                 raise BenchError(f"{mpath} is corrupt (not JSON); move the run dir aside or "
                                  "choose another --out") from None
-            if not isinstance(old, dict) or not isinstance(old.get("config"), dict):
+            if not isinstance(old, dict) or not isinstance(old.get("config"), dict) \
+                    or "created" not in old:
                 raise BenchError(f"{mpath} is not a manifest written by `bench run`; this is not "
                                  "a run dir of this harness: choose another --out")
             old_fp, new_fp = old.get("fingerprint") or {}, manifest_extra.get("fingerprint") or {}
@@ -374,12 +380,21 @@ class RunDir:
             elif fp_diff:
                 raise SpecMismatch(
                     f"{self.path} was written in another environment (run dir vs now: {fp_diff}); "
-                    "rows from different versions or renderers must not mix: resume with the "
-                    "same environment or pass a new --out")
+                    "rows from different versions, renderers or input files must not mix: resume "
+                    "with the same environment and files, or pass a new --out")
         elif any(self.path.glob("episodes*.csv")):
             raise BenchError(f"{self.path} has episode rows but no manifest.json; it is not a run "
                              "dir of this harness: choose another --out")
         else:
+            # a dir with no manifest is this harness's only if it holds nothing but what a start
+            # leaves before its manifest (locks); anything else is someone's, never written into
+            foreign = sorted(p.name for p in self.path.iterdir()
+                             if not p.name.startswith((".lock", ".manifest.lock", ".policy.json.tmp"))
+                             and not (p.name.startswith("attempts") and p.suffix == ".csv"))
+            if foreign:
+                raise BenchError(f"--out {self.path} already holds files that are not a run "
+                                 f"dir's ({', '.join(foreign[:3])}{', ...' if len(foreign) > 3 else ''}); "
+                                 "choose a new or empty dir")
             self._write_manifest(config, manifest_extra)
 
     def _write_manifest(self, config: dict, manifest_extra: dict) -> None:
@@ -394,6 +409,16 @@ class RunDir:
         process's first check, like check_policy."""
         if value is None:  # the worker could not tell (no GL context): nothing to compare
             return
+        try:
+            self._check_fingerprint_key(key, value, who)
+        except OSError as e:
+            raise self._unwritable(e) from None
+
+    def _unwritable(self, e: OSError) -> BenchError:
+        return BenchError(f"--out {self.path} cannot be written ({e.strerror}: {e.filename}); "
+                          "choose a path this user can write, or free space")
+
+    def _check_fingerprint_key(self, key: str, value, who: str) -> None:
         first = key not in self._keys_checked
         self._keys_checked.add(key)
         mpath = self.path / MANIFEST
@@ -420,12 +445,18 @@ class RunDir:
         (a hard link of a complete temp file), so two shards starting at once cannot both win.
         A dir with no rows takes a new identity, but only at this process's first check: a second
         worker that loaded another policy is refused, not written over the first."""
+        try:
+            self._check_policy(identity)
+        except OSError as e:
+            raise self._unwritable(e) from None
+
+    def _check_policy(self, identity: dict) -> None:
         first, self._policy_checked = not self._policy_checked, True
         path = self.path / POLICY
         text = json.dumps(identity, indent=1, sort_keys=True)
         tmp = path.with_name(f".{POLICY}.tmp{os.getpid()}")
-        durable_write(tmp, text)
         try:
+            durable_write(tmp, text)
             os.link(tmp, path)
             fsync_dir(self.path)
             return  # the first identity of this run dir

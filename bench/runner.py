@@ -12,11 +12,13 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import hashlib
 import multiprocessing as mp
 import multiprocessing.connection as mp_connection
 import os
 import sys
 import time
+from pathlib import Path
 
 from bench.errors import BenchError
 from bench.plan import RunConfig, plan
@@ -94,6 +96,18 @@ def _hms(s: float) -> str:
     return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
 
 
+def input_fingerprint(cfg: RunConfig) -> dict:
+    """The content of input files the config names by path only: --classification sets the
+    difficulty levels rows carry (not their keys), so a resume must not change it silently."""
+    path = cfg.extra.get("classification")
+    if not path:
+        return {}
+    try:
+        return {"classification_sha256": hashlib.sha256(Path(path).read_bytes()).hexdigest()}
+    except OSError as e:
+        raise BenchError(f"--classification {path} cannot be read ({e.strerror})") from None
+
+
 def run(cfg: RunConfig, opts: ExecOptions) -> Summary:
     from bench.render import setup_gl
 
@@ -118,7 +132,7 @@ def run(cfg: RunConfig, opts: ExecOptions) -> Summary:
     # The workers render, not this process: the first worker's GL implementation is recorded
     # (RunDir.check_fingerprint_key) and every later one must match it. Reading it here would
     # cost every `bench run` a robosuite import and a GL context (~1.5 s).
-    manifest["fingerprint"] = fingerprint(gl=False)
+    manifest["fingerprint"] = {**fingerprint(gl=False), **input_fingerprint(cfg)}
     done = rd.open(cfg.as_dict(), manifest)
     try:
         stray = set(done) - set(keys)

@@ -5,7 +5,7 @@ import json
 import pytest
 
 from bench.errors import BenchError, SpecMismatch
-from bench.results import COLUMNS, RunDir, read_rows
+from bench.results import COLUMNS, RunDir, format_row, read_rows
 
 
 def make_row(i):
@@ -234,7 +234,9 @@ def test_the_policy_identity_is_kept_and_another_refused(tmp_path):
 def test_a_second_worker_with_another_policy_is_refused_before_any_row(tmp_path):
     """Workers report ready before the first episode ends: the second one's different policy
     must be refused, not written over the first one's policy.json."""
-    (tmp_path / "r").mkdir()
+    left = RunDir(tmp_path / "r")  # a start that failed after its manifest and policy.json
+    left.open({"a": 1}, {})
+    left.close()
     (tmp_path / "r" / "policy.json").write_text('{"name": "left over from a failed start"}')
     rd = RunDir(tmp_path / "r")
     rd.open({"a": 1}, {})
@@ -315,7 +317,7 @@ def test_a_shard_start_that_failed_does_not_block_the_corrected_shard(tmp_path, 
 def test_a_json_file_that_is_not_a_manifest_is_refused_not_replaced(tmp_path):
     d = tmp_path / "d"
     d.mkdir()
-    for text in ("[]", '{"name": "someone else\'s"}'):
+    for text in ("[]", '{"name": "someone else\'s"}', '{"config": {"lr": 0.1}}'):
         (d / "manifest.json").write_text(text)
         with pytest.raises(BenchError, match="not a manifest written by `bench run`"):
             RunDir(d).open({"a": 1}, {})
@@ -389,3 +391,88 @@ def test_a_siblings_instant_alone_check_is_not_in_use(tmp_path):
         RunDir(tmp_path / "r", shard="shard1of2").open({"a": 1}, {})
     whole.close()
     assert os.path.exists(tmp_path / "r" / "manifest.json")
+
+
+def test_an_out_holding_someone_elses_files_is_refused_untouched(tmp_path):
+    """--out naming an existing dir that is not a run dir (a checkpoint dir, results/ itself):
+    refused in one line before anything is written, every file as it was."""
+    d = tmp_path / "ckpt"
+    d.mkdir()
+    (d / "policy.json").write_text('{"mine": true}')
+    (d / "model.pt").write_bytes(b"\0" * 10)
+    before = {p.name: p.read_bytes() for p in d.iterdir()}
+    with pytest.raises(BenchError, match=r"already holds files that are not a run dir's "
+                                         r"\(model\.pt, policy\.json\); choose a new or empty dir"):
+        RunDir(d).open({"a": 1}, {})
+    assert {p.name: p.read_bytes() for p in d.iterdir() if not p.name.startswith(".")} == before
+    assert not (d / "manifest.json").exists()
+    # an empty dir, or one a start left with only its locks, is taken
+    e = tmp_path / "empty"
+    (e / ".lock").parent.mkdir()
+    (e / ".lock").write_text("")
+    RunDir(e).open({"a": 1}, {})
+
+
+def test_rows_cut_inside_a_character_read_as_a_partial_line(tmp_path):
+    """A kill mid-write can cut a row inside a multi-byte character (an instruction or error
+    text): the rows before it still read, and the cut line is a partial line, not a file that
+    is "not UTF-8"."""
+    d = tmp_path / "r"
+    rd = RunDir(d)
+    rd.open({"a": 1}, {})
+    rd.append(make_row(0))
+    rd.close()
+    tail = format_row({**make_row(1), "error": "caf\u00e9"}).encode()
+    with open(d / "episodes.csv", "ab") as f:
+        f.write(tail[: tail.index("\u00e9".encode()) + 1])  # the first byte of the two
+    notes = []
+    assert [r["episode_key"] for r in read_rows(d / "episodes.csv", log=notes.append)] == \
+        [make_row(0)["episode_key"]]
+    assert len(notes) == 1 and "partial line" in notes[0]
+
+
+def test_a_policy_json_that_cannot_be_written_is_one_line(tmp_path, monkeypatch):
+    """A file system error once workers report ready (here: no hard links) is a BenchError
+    naming the dir, not a traceback; no temp file is left behind."""
+    d = tmp_path / "r"
+    rd = RunDir(d)
+    rd.open({"a": 1}, {})
+
+    def no_links(src, dst):
+        raise OSError(95, "Operation not supported", str(dst))
+    monkeypatch.setattr("os.link", no_links)
+    with pytest.raises(BenchError, match=r"cannot be written \(Operation not supported: "):
+        rd.check_policy({"name": "p"})
+    rd.close()
+    assert not list(d.glob(".policy.json.tmp*"))
+
+
+def test_an_edited_classification_file_is_refused_on_resume(tmp_path):
+    """--classification is recorded by path; the levels rows carry come from its content. An
+    edit under the same path changes no episode key, so the manifest fingerprints the content
+    and a resume after an edit is refused, the rows untouched."""
+    import hashlib
+    import shutil
+
+    from bench.plan import RunConfig
+    from bench.runner import input_fingerprint
+    from tests.helpers import SHARED
+
+    cls = tmp_path / "classification.json"
+    shutil.copy(SHARED / "fixtures" / "liberoplus" / "task_classification.json", cls)
+    cfg = RunConfig(policy="noop", suite="libero_plus", extra={"classification": str(cls)})
+    fp = input_fingerprint(cfg)
+    assert fp == {"classification_sha256": hashlib.sha256(cls.read_bytes()).hexdigest()}
+    assert input_fingerprint(RunConfig(policy="noop", suite="libero_plus")) == {}
+    rd = RunDir(tmp_path / "r")
+    rd.open({"a": 1}, {"fingerprint": fp})
+    rd.append(make_row(0))
+    rd.close()
+    cls.write_text(cls.read_text().replace('"difficulty_level": 1', '"difficulty_level": 2', 1))
+    before = (tmp_path / "r" / "episodes.csv").read_bytes()
+    with pytest.raises(SpecMismatch, match="classification_sha256"):
+        RunDir(tmp_path / "r").open({"a": 1}, {"fingerprint": input_fingerprint(cfg)})
+    assert (tmp_path / "r" / "episodes.csv").read_bytes() == before
+    with pytest.raises(BenchError, match="--classification .* cannot be read"):
+        input_fingerprint(RunConfig(policy="noop", suite="libero_plus",
+                                    extra={"classification": str(tmp_path / "gone.json")}))
