@@ -313,6 +313,15 @@ class RunDir:
         rows = []
         for p in sorted(self.path.glob("episodes*.csv")):
             rows.extend(read_rows(p))
+        header = ",".join(COLUMNS)
+        for p in (self.csv_path, self.errors_path):  # rows are appended in COLUMNS' order
+            if p.is_file() and p.stat().st_size:
+                with open(p, newline="", encoding="utf-8", errors="replace") as f:
+                    first = f.readline().rstrip("\r\n")
+                if first != header:
+                    raise BenchError(f"{p} has other columns than this version writes (another "
+                                     "version of the harness wrote it); resume with that "
+                                     "version, or pass a new --out")
         self._csv = open(self.csv_path, "a", newline="")
         if self._csv.tell() == 0:
             self._write(self._csv, ",".join(COLUMNS) + "\n")

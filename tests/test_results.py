@@ -476,3 +476,21 @@ def test_an_edited_classification_file_is_refused_on_resume(tmp_path):
     with pytest.raises(BenchError, match="--classification .* cannot be read"):
         input_fingerprint(RunConfig(policy="noop", suite="libero_plus",
                                     extra={"classification": str(tmp_path / "gone.json")}))
+
+
+def test_a_file_with_other_columns_is_not_appended_to(tmp_path):
+    """Rows are appended in this version's column order: under another header they would be
+    misread, so the resume is refused and the file kept as it was."""
+    rd = RunDir(tmp_path / "r")
+    rd.open({"a": 1}, {})
+    rd.append(make_row(0))
+    rd.close()
+    path = tmp_path / "r" / "episodes.csv"
+    lines = path.read_text().splitlines(keepends=True)
+    cols = lines[0].rstrip("\n").split(",")
+    swapped = ",".join([cols[1], cols[0], *cols[2:]]) + "\n"
+    path.write_text(swapped + "".join(lines[1:]))
+    before = path.read_bytes()
+    with pytest.raises(BenchError, match="has other columns than this version writes"):
+        RunDir(tmp_path / "r").open({"a": 1}, {})
+    assert path.read_bytes() == before
