@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import re
 import sys
 
@@ -23,12 +24,18 @@ def parse_value(v: str):
     return v
 
 
+class Malformed(BenchError):
+    """Not key=value[,key=value...] (a caller may say what the keys are)."""
+
+
 def parse_kv(text: str, what: str) -> dict:
     out = {}
     for part in filter(None, text.split(",")):
         k, sep, v = part.partition("=")
         if not sep or not k.strip():
-            raise BenchError(f"Malformed {what} {text!r}: expected key=value[,key=value...]")
+            raise Malformed(f"Malformed {what} {text!r}: expected key=value[,key=value...]")
+        if k.strip() in out:
+            raise BenchError(f"{what} {text!r} gives {k.strip()} twice; give it once")
         out[k.strip()] = parse_value(v.strip())
     return out
 
@@ -40,7 +47,7 @@ def parse_perturb(text: str) -> tuple[str, dict]:
     cls = PERTURBATIONS.get(name.strip())
     try:
         params = parse_kv(rest, f"--perturb {name}")
-    except BenchError:
+    except Malformed:
         raise BenchError(f"Malformed --perturb {text!r}: expected {name}:key=value[,key=value]; "
                          f"valid keys for {name}: {', '.join(sorted(cls.params_schema))}") from None
     cls(**params)
@@ -200,12 +207,16 @@ def cmd_run(a) -> int:
 
     pcls = policy_class(a.policy)
     protocol = get_protocol(a.protocol or pcls.protocol)
+    if a.seed_list and a.seeds != 1:
+        raise BenchError("give --seeds N or --seed-list S,S,..., not both (--seed-list sets the "
+                         "seeds, so --seeds would be dropped)")
     seeds = int_list(a.seed_list, "--seed-list") if a.seed_list else tuple(
         protocol.seed + i for i in range(a.seeds))
     if a.seeds < 1:
         raise BenchError(f"--seeds must be >= 1, got {a.seeds}")
-    if any(s < 0 for s in seeds):
-        raise BenchError(f"--seed-list must hold seeds >= 0, got {a.seed_list!r}")
+    if any(not 0 <= s < 2 ** 32 for s in seeds):  # what numpy's and MuJoCo's seeding take
+        raise BenchError(f"seeds must be in 0..{2 ** 32 - 1}, got {', '.join(map(str, seeds))}"
+                         + (" (from --seeds)" if not a.seed_list else ""))
     if a.workers < 1 or a.envs_per_worker < 1:
         raise BenchError(f"--workers and --envs-per-worker must be >= 1, got {a.workers} and "
                          f"{a.envs_per_worker}")
@@ -226,7 +237,7 @@ def cmd_run(a) -> int:
         raise BenchError(f"--episodes-per-task does not apply to {suite} (" + (
             "one episode per official variant, as upstream runs them; --sample or --limit "
             "select variants" if suite == "libero_plus" else "use --episodes-per-level") + ")")
-    if a.retries < 0 or a.episode_timeout <= 0:
+    if a.retries < 0 or not math.isfinite(a.episode_timeout) or a.episode_timeout <= 0:
         raise BenchError("--retries must be >= 0 and --episode-timeout > 0")
     pconf = {}
     for kv in a.policy_arg:
@@ -308,9 +319,25 @@ def cmd_list(a) -> int:
 COMMANDS = {"run": cmd_run, "report": cmd_report, "list": cmd_list}
 
 
+def _refuse_empty(parser: argparse.ArgumentParser, a) -> None:
+    """An option given as "" (or blanks) is refused, never read as "not given": ``--tasks ""``
+    would otherwise run every task, ``--out ""`` the default dir, ``--host ""`` every
+    interface."""
+    subs = next(x for x in parser._actions if isinstance(x, argparse._SubParsersAction))
+    for act in subs.choices[a.cmd]._actions:
+        v = getattr(a, act.dest, None)
+        if v == act.default:
+            continue
+        if any(isinstance(x, str) and not x.strip() for x in (v if isinstance(v, list) else [v])):
+            name = max(act.option_strings, key=len) if act.option_strings else act.dest
+            raise BenchError(f"{name} is empty; give a value or leave it out")
+
+
 def main(argv=None) -> int:
-    a = build_parser().parse_args(argv)
+    parser = build_parser()
+    a = parser.parse_args(argv)
     try:
+        _refuse_empty(parser, a)
         return COMMANDS[a.cmd](a)
     except BenchError as e:
         print(f"error: {e}", file=sys.stderr)

@@ -172,6 +172,12 @@ def cmd_preview(a) -> int:
         raise BenchError(f"-o {a.out}: the folder {out.parent} does not exist; create it first")
     if a.cell < 16 or a.wait_steps < 0:
         raise BenchError("--cell must be >= 16 and --wait-steps >= 0")
+    if not 0 <= a.seed < 2 ** 32:  # what numpy's and MuJoCo's seeding take
+        raise BenchError(f"--seed must be in 0..{2 ** 32 - 1}, got {a.seed}")
+    if canonical_suite(a.suite).startswith("libero_plus"):
+        raise BenchError(f"preview shows a LIBERO suite's scene under --perturb levels; "
+                         f"{a.suite} is a list of variants: pass the LIBERO suite it perturbs "
+                         "(libero_spatial, ...) with --perturb")
     rows = [parse_perturb(p) for p in a.perturb] or None
     setup_gl()
     sheet = render_sheet(canonical_suite(a.suite), a.task, rows, cell=a.cell, seed=a.seed,

@@ -126,8 +126,11 @@ def _read_manifest(path: Path) -> dict | None:
     except (json.JSONDecodeError, UnicodeDecodeError):
         raise BenchError(f"{mpath} is corrupt (not JSON); restore it or report the episodes.csv "
                          "file alone") from None
-    if not isinstance(m, dict):
-        raise BenchError(f"{mpath} is not a manifest written by `bench run`")
+    cfg = m.get("config") if isinstance(m, dict) else None
+    if not isinstance(cfg, dict) or not isinstance(cfg.get("seeds", []), list) \
+            or not isinstance(m.get("fingerprint", {}), dict):
+        raise BenchError(f"{mpath} is not a manifest written by `bench run` (edited by hand?); "
+                         "restore it or report the episodes.csv file alone")
     return m
 
 

@@ -112,6 +112,10 @@ def run(cfg: RunConfig, opts: ExecOptions) -> Summary:
     from bench.render import setup_gl
 
     specs = plan(cfg)
+    if not specs:  # a run dir of nothing, exit 0, would read as a finished run
+        raise BenchError("these options select no episodes (the filters leave none: "
+                         "--tasks, --dimensions, --difficulty, --classification, ...); widen "
+                         "them (bench list --suite ... shows what a filter keeps)")
     keys = [s.episode_key for s in specs]
     if len(set(keys)) != len(keys):
         raise BenchError("internal: the plan has duplicate episode keys")

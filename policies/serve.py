@@ -250,7 +250,7 @@ def cmd_serve(a) -> int:
     from bench.cli import parse_kv
     from policies import make_policy
 
-    if a.max_batch < 1 or a.max_wait_ms < 0 or a.max_frame_bytes < 1024:
+    if a.max_batch < 1 or not 0 <= a.max_wait_ms < float("inf") or a.max_frame_bytes < 1024:
         raise BenchError("--max-batch must be >= 1, --max-wait-ms >= 0, --max-frame-bytes >= 1024")
     if not 0 <= a.port <= 65535:
         raise BenchError(f"--port must be in 0..65535, got {a.port}")
@@ -274,6 +274,9 @@ def cmd_serve(a) -> int:
         asyncio.run(server.serve_forever())
     except KeyboardInterrupt:
         pass
+    except OSError as e:  # the port in use, a host that does not resolve or is not this machine's
+        raise BenchError(f"cannot listen on {a.host}:{a.port} ({e.strerror or e}); pick a free "
+                         "--port (0: any) or a --host of this machine") from None
     finally:
         server.batcher.close()
         policy.close()

@@ -119,7 +119,15 @@ def test_kill_9_then_resume_completes_exactly_the_missing(tmp_path):
     (["--suite", "libero_plus", "--dimensions", "camera,camera"], "camera more than once"),
     (["--ray-address", "127.0.0.1:6379"], "need --executor ray"),
     (["--envs-per-worker", "0"], "--envs-per-worker must be >= 1"),
-    (["--seed-list", "-1"], "seeds >= 0"),
+    (["--seed-list", "-1"], "seeds must be in 0..4294967295, got -1"),
+    (["--seed-list", "5000000000"], "seeds must be in 0..4294967295"),
+    # "" is refused, never read as "not given" (all tasks, the default seeds)
+    (["--tasks", ""], "--tasks is empty; give a value or leave it out"),
+    (["--seed-list", " "], "--seed-list is empty"),
+    (["--protocol", ""], "--protocol is empty"),
+    (["--episode-timeout", "nan"], "--episode-timeout > 0"),
+    (["--perturb", "light:level=1,level=2"], "gives level twice"),
+    (["--seeds", "3", "--seed-list", "7"], "not both"),
     (["--policy", "json:JSONDecoder"], "is not a policy"),
     (["--policy", ".x:Y"], "Cannot load policy '.x:Y'"),
     (["--policy-arg", "sclae=0.5"], "unexpected keyword argument 'sclae'"),
@@ -291,3 +299,48 @@ def test_rows_of_episodes_outside_the_plan_are_refused_on_resume(tmp_path):
     assert p.returncode == 2 and "Traceback" not in p.stderr
     assert "1 of the 2 episodes" in p.stderr and "not in this plan" in p.stderr
     assert len(rows(out)) == 2  # nothing run, nothing rewritten
+
+
+def test_empty_out_and_empty_plans_are_refused(tmp_path):
+    """--out "" is not the default dir; filters that leave no episode are an error, not a
+    finished run of nothing."""
+    p = run_bench("run", "--policy", "noop", "--suite", "libero_spatial", "--out", "")
+    assert p.returncode == 2 and "--out is empty" in p.stderr and "Traceback" not in p.stderr
+    cls = tmp_path / "c.json"
+    cls.write_text("{}")
+    out = tmp_path / "r"
+    p = run_bench("run", "--policy", "noop", "--suite", "libero_plus", "--classification",
+                  str(cls), "--difficulty", "1", "--out", str(out))
+    err = [ln for ln in p.stderr.splitlines() if ln.startswith("error:")]
+    assert p.returncode == 2 and len(err) == 1 and "select no episodes" in err[0], p.stderr
+    assert not out.exists()
+    p = run_bench("list", "--suite", "libero_plus", "--dimensions", "")
+    assert p.returncode == 2 and "--dimensions is empty" in p.stderr
+    p = run_bench("report", "")
+    assert p.returncode == 2 and "paths is empty" in p.stderr
+
+
+def test_report_serve_preview_bad_input_is_one_line(tmp_path):
+    import socket
+
+    d = tmp_path / "run"
+    d.mkdir()
+    (d / "episodes.csv").write_text("")
+    for text in ('{"config": 5}', '{"config": {"seeds": 5}}'):
+        (d / "manifest.json").write_text(text)
+        p = run_bench("report", str(d))
+        assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
+        assert "is not a manifest written by `bench run`" in p.stderr
+    with socket.socket() as s:  # a port in use
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        p = run_bench("serve", "--policy", "noop", "--port", str(port), timeout=120)
+    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
+    assert f"cannot listen on 127.0.0.1:{port}" in p.stderr
+    p = run_bench("serve", "--policy", "noop", "--max-wait-ms", "nan")
+    assert p.returncode == 2 and "--max-wait-ms >= 0" in p.stderr
+    p = run_bench("preview", "--suite", "libero_plus", "-o", str(tmp_path / "x.png"))
+    assert p.returncode == 2 and "list of variants" in p.stderr and "Traceback" not in p.stderr
+    p = run_bench("preview", "--seed", "-1", "-o", str(tmp_path / "x.png"))
+    assert p.returncode == 2 and "--seed must be in 0.." in p.stderr
