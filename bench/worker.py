@@ -334,6 +334,15 @@ def die_with_parent(parent_pid: int | None) -> None:
 def worker_main(wid: int, args: dict, inbox, outbox) -> None:
     """Process entry point: build the worker, then answer specs until a None arrives. ``outbox``
     is this worker's own pipe to the parent (a Connection)."""
+    try:
+        _worker_main(wid, args, inbox, outbox)
+    except KeyboardInterrupt:
+        # Ctrl-C reaches the whole process group; the parent says what happened, once. Leave
+        # at once and quietly: no traceback per worker, no GL finalisers after EGL is gone
+        os._exit(130)
+
+
+def _worker_main(wid: int, args: dict, inbox, outbox) -> None:
     die_with_parent(args.get("parent_pid"))
     os.environ.update(args.get("env", {}))
     try:

@@ -178,6 +178,34 @@ def test_killing_the_parent_alone_takes_its_workers_with_it(tmp_path):
     assert not alive
 
 
+def test_ctrl_c_is_one_line_and_takes_the_workers(tmp_path):
+    """Ctrl-C signals the whole process group, workers included: the parent says so once, no
+    worker prints a traceback, and they are gone."""
+    out = tmp_path / "run"
+    args = ["run", "--policy", "tests.faulty:HangOncePolicy", "--policy-arg",
+            f"marker_dir={tmp_path}", "--suite", "libero_spatial", "--tasks", "0",
+            "--episodes-per-task", "2", "--out", str(out), "--image-size", "64", "--max-steps",
+            "30", "--wait-steps", "2", "--quiet"]
+    proc = subprocess.Popen(bench_cmd(*args), cwd=ROOT, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.time() + 240
+    while time.time() < deadline and not list(tmp_path.glob("hang_once-*")):
+        time.sleep(0.2)
+    assert list(tmp_path.glob("hang_once-*")), "the worker never reached the hanging call"
+    workers = [int(k) for k in Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text()
+               .split() if "spawn_main" in Path(f"/proc/{k}/cmdline").read_text()]
+    assert workers
+    os.killpg(proc.pid, signal.SIGINT)
+    err = proc.communicate(timeout=60)[1]
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and "Exception ignored" not in err, err
+    assert [ln for ln in err.splitlines() if ln.startswith("interrupted:")] == [
+        "interrupted: finished episodes are saved; run the same command to resume"], err
+    assert "KeyboardInterrupt" not in err and "EGL" not in err, err
+    assert not [w for w in workers if Path(f"/proc/{w}").exists()
+                and "spawn_main" in Path(f"/proc/{w}/cmdline").read_text()]
+
+
 def test_a_start_that_fails_before_any_episode_leaves_no_run_dir(tmp_path):
     """dreamwam's package is not installed here: the worker cannot load the policy."""
     out = tmp_path / "r"
