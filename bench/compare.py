@@ -52,6 +52,9 @@ def paired(rows: list[dict], a: str, b: str):
     finished, or an error row may still be retried into a result); and the pairs whose two
     episodes ran under different conditions (protocol, step limit), by the two conditions."""
     a, b = resolve(rows, a), resolve(rows, b)
+    if a == b:
+        raise BenchError(f"--compare: both sides are {a}; name two different policies (or "
+                         "labels)")
     by = {a: {}, b: {}}
     seen: dict[str, dict] = {a: {}, b: {}}
     for r in rows:

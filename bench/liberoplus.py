@@ -154,8 +154,13 @@ def select(extra: dict, tasks=None) -> list[dict]:
         vs = [v for v in vs if ids[v["task_suite"]][v["base"]] in keep]
     if extra.get("classification"):
         diff = _classification(extra["classification"])
+        missing = [v["name"] for v in vs if (v["task_suite"], v["name"]) not in diff]
+        if missing:  # rows would carry no level, and --difficulty would drop them unsaid
+            raise BenchError(f"--classification {extra['classification']} has no entry for "
+                             f"{len(missing)} of the {len(vs)} variants (e.g. {missing[0]}); "
+                             "pass upstream's task_classification.json, which lists them all")
         for v in vs:
-            v["difficulty"] = diff.get((v["task_suite"], v["name"]))
+            v["difficulty"] = diff[(v["task_suite"], v["name"])]
     if extra.get("dimensions"):
         dims = extra["dimensions"].split(",")
         bad = [d for d in dims if d not in DIMENSIONS]

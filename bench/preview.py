@@ -168,6 +168,8 @@ def cmd_preview(a) -> int:
     out = Path(a.out)  # checked before minutes of rendering, not after
     if out.suffix.lower() not in (".png", ".jpg", ".jpeg"):
         raise BenchError(f"-o {a.out}: give a .png or .jpg file name")
+    if out.is_dir():
+        raise BenchError(f"-o {a.out} is a folder; give a .png or .jpg file name in it")
     if not out.parent.is_dir():
         raise BenchError(f"-o {a.out}: the folder {out.parent} does not exist; create it first")
     if a.cell < 16 or a.wait_steps < 0:

@@ -334,14 +334,28 @@ def test_empty_out_and_empty_plans_are_refused(tmp_path):
     finished run of nothing."""
     p = run_bench("run", "--policy", "noop", "--suite", "libero_spatial", "--out", "")
     assert p.returncode == 2 and "--out is empty" in p.stderr and "Traceback" not in p.stderr
+    from tests.helpers import SHARED
+
+    levels = json.loads((SHARED / "fixtures" / "liberoplus" / "task_classification.json")
+                        .read_text())
+    for entries in levels.values():  # every variant at level 1: --difficulty 2 keeps none
+        for e in entries:
+            e["difficulty_level"] = 1
     cls = tmp_path / "c.json"
-    cls.write_text("{}")
+    cls.write_text(json.dumps(levels))
     out = tmp_path / "r"
     p = run_bench("run", "--policy", "noop", "--suite", "libero_plus", "--classification",
-                  str(cls), "--difficulty", "1", "--out", str(out))
+                  str(cls), "--difficulty", "2", "--out", str(out))
     err = [ln for ln in p.stderr.splitlines() if ln.startswith("error:")]
     assert p.returncode == 2 and len(err) == 1 and "select no episodes" in err[0], p.stderr
     assert not out.exists()
+    cls.write_text("{}")  # not upstream's file: no variant has a level
+    p = run_bench("run", "--policy", "noop", "--suite", "libero_plus", "--classification",
+                  str(cls), "--out", str(out))
+    assert p.returncode == 2 and "has no entry for 10030 of the 10030 variants" in p.stderr
+    assert not out.exists()
+    p = run_bench("report", str(tmp_path), "--compare", "noop", "noop")
+    assert p.returncode == 2
     p = run_bench("list", "--suite", "libero_plus", "--dimensions", "")
     assert p.returncode == 2 and "--dimensions is empty" in p.stderr
     p = run_bench("report", "")
