@@ -274,8 +274,7 @@ class RunDir:
             return self._open(config, manifest_extra)
         except OSError as e:  # a dir this user cannot write, a full disk
             self.close()
-            raise BenchError(f"--out {self.path} cannot be written ({e.strerror}: {e.filename}); "
-                             "choose a path this user can write, or free space") from None
+            raise self._unwritable(e) from None
 
     def _open(self, config: dict, manifest_extra: dict) -> dict[str, dict]:
         self._lock()
@@ -324,10 +323,10 @@ class RunDir:
                                      "version, or pass a new --out")
         self._csv = open(self.csv_path, "a", newline="")
         if self._csv.tell() == 0:
-            self._write(self._csv, ",".join(COLUMNS) + "\n")
+            self._write(self._csv, header + "\n")
         self._att = open(self.errors_path, "a", newline="")
         if self._att.tell() == 0:
-            self._write(self._att, ",".join(COLUMNS) + "\n")
+            self._write(self._att, header + "\n")
         return latest_by_key(rows)
 
     @contextlib.contextmanager
@@ -397,13 +396,15 @@ class RunDir:
         else:
             # a dir with no manifest is this harness's only if it holds nothing but what a start
             # leaves before its manifest (locks); anything else is someone's, never written into
+            ours = (".lock", ".manifest.lock", f".{POLICY}.tmp")
             foreign = sorted(p.name for p in self.path.iterdir()
-                             if not p.name.startswith((".lock", ".manifest.lock", ".policy.json.tmp"))
+                             if not p.name.startswith(ours)
                              and not (p.name.startswith("attempts") and p.suffix == ".csv"))
             if foreign:
+                more = ", ..." if len(foreign) > 3 else ""
                 raise BenchError(f"--out {self.path} already holds files that are not a run "
-                                 f"dir's ({', '.join(foreign[:3])}{', ...' if len(foreign) > 3 else ''}); "
-                                 "choose a new or empty dir")
+                                 f"dir's ({', '.join(foreign[:3])}{more}); choose a new or empty "
+                                 "dir")
             self._write_manifest(config, manifest_extra)
 
     def _write_manifest(self, config: dict, manifest_extra: dict) -> None:

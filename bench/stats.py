@@ -35,13 +35,9 @@ def seed_mean(xs, seeds=None) -> float:
     """The mean over seeds of each seed's mean (a report cell's rate), or the plain mean without
     ``seeds`` (a label per value); the two agree when every seed has as many values."""
     xs = list(xs)
-    if seeds is None:
-        return mean(xs)
-    by: dict = {}
-    for x, s in zip(xs, seeds, strict=True):
-        t, n = by.get(s, (0, 0))
-        by[s] = (t + x, n + 1)
-    return mean(t / n for t, n in by.values())
+    if not xs:
+        return float("nan")
+    return _value(_units(xs, None, None if seeds is None else _one_seed(list(seeds))))
 
 
 def _units(d: list[int], clusters=None, seeds=None) -> list[tuple]:

@@ -203,8 +203,8 @@ def test_detail_says_what_the_interval_is_and_has_no_std_for_one_seed(tmp_path):
     rows = [row("p", "libero_goal", 42, int(i < 5)) for i in range(20)]
     md = report.render([write(tmp_path, rows)], detail=True)
     assert "Wilson 95% of the pooled k/n" in md
-    assert "| p | Goal | s42: 25.0 (5/20) | - (one seed) | 5 / 20 | 11.2-46.9 | - (one scene) | 0 |" \
-        in md
+    assert "| p | Goal | s42: 25.0 (5/20) | - (one seed) | 5 / 20 | 11.2-46.9 | - (one scene) " \
+           "| 0 |" in md
 
 
 def test_detail_interval_resamples_scenes_with_their_seeds(tmp_path):
@@ -705,5 +705,6 @@ def test_compare_weights_seeds_as_the_report_does(tmp_path):
     assert stats.seed_mean(a, seeds) == pytest.approx(0.5)
     # every scene under both seeds: the same numbers as pooling, interval included
     even = [1, 0, 1, 1, 0, 0]
-    assert stats.paired_bootstrap(even, [0] * 6, clusters=[0, 1, 2] * 2, seeds=[42] * 3 + [43] * 3) \
-        == stats.paired_bootstrap(even, [0] * 6, clusters=[0, 1, 2] * 2)
+    seeded = stats.paired_bootstrap(even, [0] * 6, clusters=[0, 1, 2] * 2,
+                                    seeds=[42] * 3 + [43] * 3)
+    assert seeded == stats.paired_bootstrap(even, [0] * 6, clusters=[0, 1, 2] * 2)

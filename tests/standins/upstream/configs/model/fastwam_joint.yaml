@@ -1,4 +1,4 @@
-# Stand-in of FastWAM's configs/model/fastwam_joint.yaml (tests only): the target is the stand-in model.
+# Stand-in of FastWAM's configs/model/fastwam_joint.yaml (tests only): targets the stand-in.
 _target_: fastwam.runtime.create_fastwam_joint
 model_id: Wan-AI/Wan2.2-TI2V-5B
 tokenizer_model_id: Wan-AI/Wan2.1-T2V-1.3B
