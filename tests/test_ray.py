@@ -286,6 +286,13 @@ def test_fingerprint_mismatch_is_refused():
     # the GL implementation read from a real context, not just the MUJOCO_GL name
     assert mine["gl"] and mine["gl"].count(" | ") == 2, mine
     assert "gl" not in fingerprint(gl=False)
+    # the image code that draws LIBERO-Plus noise and resizes a remote policy's images is in it
+    import platform
+    from importlib.metadata import version
+
+    for dist in ("opencv-python-headless", "pillow", "mujoco", "robosuite"):
+        assert mine[dist] == version(dist), (dist, mine)
+    assert mine["python"] == ".".join(platform.python_version_tuple()[:2])
     check_fingerprint(mine, dict(mine))
     check_fingerprint(mine, {**mine, "gl": "NVIDIA | H100 | 4.6"}, skip=("gl",))
     with pytest.raises(BenchError, match="gl"):
