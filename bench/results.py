@@ -260,6 +260,7 @@ class RunDir:
         self.created = False  # open() made the directory
         self._policy_checked = False  # check_policy accepted a first identity in this process
         self._keys_checked: set[str] = set()  # the same for check_fingerprint_key
+        self._resume: dict | None = None  # this start resumes a run: its record, not yet written
 
     def open(self, config: dict, manifest_extra: dict) -> dict[str, dict]:
         """Lock, check or write the manifest, repair a torn line; return existing rows by key."""
@@ -391,6 +392,13 @@ class RunDir:
                     f"{self.path} was written in another environment (run dir vs now: {fp_diff}); "
                     "rows from different versions, renderers or input files must not mix: resume "
                     "with the same environment and files, or pass a new --out")
+            else:
+                # a resume: the manifest keeps the first start's command and versions, and gains
+                # a record of this start once it writes a row (a start refused later, by its
+                # policy or GL implementation, or one with nothing left to run, leaves none)
+                self._resume = {"at": _now(), "shard": self.shard or None,
+                                **{k: manifest_extra[k] for k in ("command", "versions")
+                                   if k in manifest_extra}}
         elif any(self.path.glob("episodes*.csv")):
             raise BenchError(f"{self.path} has episode rows but no manifest.json; it is not a run "
                              "dir of this harness: choose another --out")
@@ -564,11 +572,31 @@ class RunDir:
                              "free space and rerun the same command to resume") from None
 
     def append(self, row: dict) -> None:
+        self._record_resume()
         self._write(self._csv, format_row(row))
 
     def append_attempt(self, row: dict) -> None:
         """An attempt that errored and will be retried: kept for the record, not as a result."""
+        self._record_resume()
         self._write(self._att, format_row(row))
+
+    def _record_resume(self) -> None:
+        """Before a resumed start's first row: add it to the manifest's "resumes" (when, which
+        shard, its command and versions: a later start may differ from the first in what does
+        not change results, --workers, --executor, --retry-errors, and in unfingerprinted
+        versions), so every row's start can be traced."""
+        if self._resume is None:
+            return
+        resume, self._resume = self._resume, None
+        mpath = self.path / MANIFEST
+        try:
+            with self._manifest_lock():
+                manifest = json.loads(mpath.read_text())
+                manifest.setdefault("resumes", []).append(resume)
+                atomic_write(mpath, json.dumps(manifest, indent=2, sort_keys=True, default=str),
+                             durable=True)
+        except OSError as e:
+            raise self._unwritable(e) from None
 
     def close(self) -> None:
         for f in (getattr(self, "_csv", None), getattr(self, "_att", None)):

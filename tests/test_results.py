@@ -25,6 +25,37 @@ def test_append_read_roundtrip(tmp_path):
     assert list(rows[0]) == COLUMNS
 
 
+def test_a_resume_that_writes_rows_is_recorded_in_the_manifest(tmp_path):
+    """The manifest keeps the first start's command; each later start that writes a row adds
+    its own (with its shard and versions) to "resumes"; a start that writes nothing adds none."""
+    path = tmp_path / "r"
+    first = {"command": ["bench", "run", "--workers", "1"], "versions": {"mujoco": "3.3.2"}}
+    rd = RunDir(path)
+    rd.open({"a": 1}, first)
+    rd.append(make_row(0))
+    rd.close()
+    m0 = json.loads((path / "manifest.json").read_text())
+    assert "resumes" not in m0 and m0["command"] == first["command"]
+    rd = RunDir(path)  # everything done, or refused later: no row, no record
+    assert set(rd.open({"a": 1}, {**first, "command": ["bench", "run", "--workers", "8"]}))
+    rd.close()
+    assert json.loads((path / "manifest.json").read_text()) == m0
+    again = {"command": ["bench", "run", "--workers", "2", "--retry-errors"],
+             "versions": {"mujoco": "3.3.2", "python": "3.11.9"}}
+    for shard in ("", "shard1of2"):
+        rd = RunDir(path, shard=shard)
+        rd.open({"a": 1}, again)
+        rd.append_attempt(make_row(1))
+        rd.append(make_row(1))
+        rd.close()
+    m = json.loads((path / "manifest.json").read_text())
+    assert {k: v for k, v in m.items() if k != "resumes"} == m0
+    assert [(r["command"], r["versions"], r["shard"]) for r in m["resumes"]] == [
+        (again["command"], again["versions"], None),
+        (again["command"], again["versions"], "shard1of2")]
+    assert all(r["at"] >= m0["created"] for r in m["resumes"])
+
+
 def test_torn_last_line_is_quarantined(tmp_path, capsys):
     rd = RunDir(tmp_path / "r")
     rd.open({"a": 1}, {})
