@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import os
 import re
 import sys
 
@@ -196,6 +197,13 @@ def liberoplus_extra(a, suite: str | None = None) -> dict:
             if k in out and suite not in suites and out[k] != PLUS_DEFAULTS.get(k):
                 raise BenchError(f"--{k.replace('_', '-')} applies to --suite "
                                  f"{' or '.join(suites)} only, not {suite}; drop it")
+    if out.get("liberoplus_assets") and not os.path.isdir(
+            os.path.expanduser(out["liberoplus_assets"])):
+        # `list` never builds the scenes that read it, and `run` would find out mid-plan
+        from bench.liberoplus_assets import WHAT_DIR_IS
+
+        raise BenchError(f"--liberoplus-assets {out['liberoplus_assets']}: not a directory; "
+                         f"{WHAT_DIR_IS}")
     return out
 
 

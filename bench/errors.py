@@ -13,6 +13,12 @@ class DependencyNotInstalled(BenchError):
     """An optional package or system library is missing."""
 
 
+class Interrupted(BenchError):
+    """Ctrl-C before this start wrote anything: nothing is saved, so no resume is promised."""
+
+    exit_code = 130
+
+
 class SpecMismatch(BenchError):
     """A run dir, manifest or config does not match what was asked for."""
 

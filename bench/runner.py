@@ -20,7 +20,7 @@ import sys
 import time
 from pathlib import Path
 
-from bench.errors import BenchError
+from bench.errors import BenchError, Interrupted
 from bench.plan import RunConfig, plan
 from bench.results import RunDir, versions
 from bench.spec import EpisodeSpec
@@ -164,9 +164,12 @@ def run(cfg: RunConfig, opts: ExecOptions) -> Summary:
             LocalExecutor(cfg, opts, rd, summary, backend).run(todo)
         summary.wall_s = time.time() - t0
         return summary
-    except BaseException:
+    except BaseException as e:
         if rd.discard_if_unused():  # a start that failed before any episode leaves nothing
             print(f"{opts.out}: removed (no episode was written)", file=sys.stderr)
+            if isinstance(e, KeyboardInterrupt):  # not "finished episodes are saved"
+                raise Interrupted("interrupted before any episode finished; nothing was "
+                                  "saved") from None
         raise
     finally:
         rd.close()

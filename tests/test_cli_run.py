@@ -178,12 +178,17 @@ def test_killing_the_parent_alone_takes_its_workers_with_it(tmp_path):
     assert not alive
 
 
-def test_ctrl_c_is_one_line_and_takes_the_workers(tmp_path):
+@pytest.mark.parametrize("bad_init, line", [
+    (0, "error: interrupted before any episode finished; nothing was saved"),
+    (1, "interrupted: finished episodes are saved; run the same command to resume")])
+def test_ctrl_c_is_one_line_and_takes_the_workers(tmp_path, bad_init, line):
     """Ctrl-C signals the whole process group, workers included: the parent says so once, no
-    worker prints a traceback, and they are gone."""
+    worker prints a traceback, and they are gone. Its line promises a resume only where an
+    episode was saved (the hang is in the first episode, or in the second)."""
     out = tmp_path / "run"
     args = ["run", "--policy", "tests.faulty:HangOncePolicy", "--policy-arg",
-            f"marker_dir={tmp_path}", "--suite", "libero_spatial", "--tasks", "0",
+            f"marker_dir={tmp_path}", "--policy-arg", f"bad_init={bad_init}", "--suite",
+            "libero_spatial", "--tasks", "0",
             "--episodes-per-task", "2", "--out", str(out), "--image-size", "64", "--max-steps",
             "30", "--wait-steps", "2", "--quiet"]
     proc = subprocess.Popen(bench_cmd(*args), cwd=ROOT, stdout=subprocess.DEVNULL,
@@ -199,8 +204,8 @@ def test_ctrl_c_is_one_line_and_takes_the_workers(tmp_path):
     err = proc.communicate(timeout=60)[1]
     assert proc.returncode == 130, err
     assert "Traceback" not in err and "Exception ignored" not in err, err
-    assert [ln for ln in err.splitlines() if ln.startswith("interrupted:")] == [
-        "interrupted: finished episodes are saved; run the same command to resume"], err
+    assert [ln for ln in err.splitlines() if "interrupted" in ln] == [line], err
+    assert out.exists() == bool(bad_init), err
     assert "KeyboardInterrupt" not in err and "EGL" not in err, err
     assert not [w for w in workers if Path(f"/proc/{w}").exists()
                 and "spawn_main" in Path(f"/proc/{w}/cmdline").read_text()]
@@ -386,3 +391,10 @@ def test_report_serve_preview_bad_input_is_one_line(tmp_path):
     assert p.returncode == 2 and "list of variants" in p.stderr and "Traceback" not in p.stderr
     p = run_bench("preview", "--seed", "-1", "-o", str(tmp_path / "x.png"))
     assert p.returncode == 2 and "--seed must be in 0.." in p.stderr
+    for cmd in ("list", "run"):  # list never builds a scene that reads the dir, run did mid-plan
+        p = run_bench(cmd, "--suite", "libero_plus", "--liberoplus-assets", str(tmp_path / "no"),
+                      *(("--policy", "scripted", "--out", str(tmp_path / "r")) if cmd == "run"
+                        else ()))
+        assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
+        assert f"--liberoplus-assets {tmp_path / 'no'}: not a directory" in p.stderr
+    assert not (tmp_path / "r").exists()
