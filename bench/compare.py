@@ -96,7 +96,7 @@ def _interval(lo: float, hi: float, groups) -> str:
     resample is then the estimate, and a zero-width interval would read as certainty."""
     if all(len({p[2] for p in g}) < 2 for g in groups):
         return "- (one scene)"
-    return f"[{100 * lo:+.1f}, {100 * hi:+.1f}]"
+    return f"[{100 * lo:+.2f}, {100 * hi:+.2f}]"
 
 
 def compare_md(rows: list[dict], a: str, b: str) -> str:
@@ -131,8 +131,8 @@ def compare_md(rows: list[dict], a: str, b: str) -> str:
         d, lo, hi = stats.paired_bootstrap(xa, xb, clusters=[p[2] for p in pr], seeds=seeds)
         wa = sum(1 for p in pr if p[0] > p[1])
         wb = sum(1 for p in pr if p[1] > p[0])
-        lines.append(f"| {g}{mark} | {len(pr)} | {out} | {100 * stats.seed_mean(xa, seeds):.1f} | "
-                     f"{100 * stats.seed_mean(xb, seeds):.1f} | {100 * d:+.1f} | "
+        lines.append(f"| {g}{mark} | {len(pr)} | {out} | {100 * stats.seed_mean(xa, seeds):.2f} | "
+                     f"{100 * stats.seed_mean(xb, seeds):.2f} | {100 * d:+.2f} | "
                      f"{_interval(lo, hi, [pr])} | {stats.mcnemar_p(wb, wa):.3g} | {wa} | {wb} |")
     for table, cols in AVERAGED.items():  # one mean per benchmark, over its Avg.'s columns
         groups = [ps[(table, c)] for c in cols if (table, c) in ps]
@@ -145,7 +145,7 @@ def compare_md(rows: list[dict], a: str, b: str) -> str:
         out = sum(excluded[(table, c)] for c in cols if (table, c) in ps)
         mark = PARTIAL if any((table, c) in provisional for c in cols if (table, c) in ps) else ""
         lines.append(f"| {table}: mean over the {len(groups)} groups (unweighted, as Avg.){mark} "
-                     f"| {n} | {out} | {100 * ma:.1f} | {100 * mb:.1f} | {100 * d:+.1f} | "
+                     f"| {n} | {out} | {100 * ma:.2f} | {100 * mb:.2f} | {100 * d:+.2f} | "
                      f"{_interval(lo, hi, groups)} (resampled within groups) | - | - | - |")
     lines.append("\nA group's rates and difference are means over seeds of each seed's paired "
                  "rate, as the report's cells average seeds (the pooled rate where every seed "

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from bench.report import (LIBERO_COLS, PARTIAL, PLUS_COLS, PLUS_NAMES, UNEVEN, _avg_md,
+from bench.report import (LIBERO_COLS, PARTIAL, PLUS_COLS, PLUS_NAMES, SUBSET, UNEVEN, _avg_md,
                           _cell_md)
 from bench.suites import SUITE_COLUMNS
 
@@ -44,9 +44,11 @@ def _rows(title, cols, names, measured, paper, digits):
 def reference_md(tables) -> str:
     by = {t.title: t for t in tables}
     parts = [_rows("LIBERO-Plus", PLUS_COLS, PLUS_NAMES, by.get("LIBERO-Plus"), PAPER_PLUS, 2),
-             _rows("LIBERO", LIBERO_COLS, SUITE_COLUMNS, by.get("LIBERO"), PAPER_LIBERO, 1)]
+             _rows("LIBERO", LIBERO_COLS, SUITE_COLUMNS, by.get("LIBERO"), PAPER_LIBERO, 2)]
     return "\n".join(parts) + ("Reference rows are the paper's reported numbers, not measured "
                                f"here. * Avg. over the columns present only; {PARTIAL} from a run "
                                f"that has not finished or has error rows; {UNEVEN} seeds over "
-                               "different episodes. Policy names map: " + ", ".join(
+                               f"different episodes; {SUBSET} fewer episodes per seed than the "
+                               "protocol's, which the paper's rows ran in full: not comparable. "
+                               "Policy names map: " + ", ".join(
                                    f"{k} = {v}" for k, v in POLICY_NAMES.items()) + ".\n")

@@ -62,7 +62,7 @@ def test_nan_actions_are_the_policys_failure_not_an_error(tmp_path):
     assert not attempts(out)  # nothing to retry
     rep = run_bench("report", str(out), check=True).stdout
     pol = "tests.faulty:NaNPolicy"
-    assert f"| {pol} | - | - | 0.0 | - | 0.0* |" in rep and "Errors" not in rep
+    assert f"| {pol} | - | - | 0.00\u00a7 | - | 0.00*\u00a7 |" in rep and "Errors" not in rep
     assert "counted as failures" in rep and f"| {pol} | invalid_action | 2 |" in rep
 
 

@@ -32,6 +32,6 @@ def test_official_sample_two_seeds_report_compare_reference(tmp_path):
     rep = run_bench("report", str(tmp_path), "--compare", "random", "noop", "--reference",
                     "paper", check=True).stdout
     assert "| Policy | Cam. | Robot | Lang. | Light | Bg. | Noise | Layout | Avg. | Pooled |" in rep
-    assert "| random | 0.00 |" in rep and "substitute share" in rep
+    assert "| random | 0.00\u00a7 |" in rep and "substitute share" in rep
     assert "Paired comparison: random - noop" in rep and "| all (pooled) | 14 | 0 |" in rep
     assert "*DreamWAM* | *paper (reference)* | *53.78*" in rep

@@ -5,6 +5,7 @@ import json
 import pytest
 
 from bench import report, stats
+from bench.errors import BenchError
 from bench.results import COLUMNS, format_row
 
 
@@ -49,13 +50,13 @@ def test_libero_table_mean_over_seeds_and_unweighted_avg(tmp_path):
     assert t.errors["p"]["libero_object"] == 1
     md = report.render([d])
     # the error row may still become a success or a failure (--retry-errors): provisional
-    assert "| p | 50.0 | 75.0\u2020 | - | - | 62.5*\u2020 |" in md
+    assert "| p | 50.00\u00a7 | 75.00\u2020\u00a7 | - | - | 62.50*\u2020\u00a7 |" in md
     assert "**finished with 1 error row(s)** (\u2020" in md
     assert "step" in md and "Errors" in md
     # object, seed 1: 1/2 ok and 1 error is 1/3 to 2/3; seed 2 2/2: the cell 66.7 to 83.3
     assert t.bounds("p", "libero_object") == pytest.approx(((1 / 3 + 1) / 2, (2 / 3 + 1) / 2))
     assert "each number with its error rows all failures \u2013 all successes" in md
-    assert "| p | 50.0\u201350.0 | 66.7\u201383.3 | - | - | 58.3\u201366.7* |" in md
+    assert "| p | 50.00\u201350.00 | 66.67\u201383.33 | - | - | 58.33\u201366.67* |" in md
     recs = json.loads(report.render([d], fmt="json"))
     sp = [r for r in recs if r["column"] == "libero_spatial" and r["seed"] == 1][0]
     assert (sp["successes"], sp["episodes"]) == (3, 4)
@@ -123,7 +124,7 @@ def test_compare_known_answer(tmp_path):
             rows.append(r)
     d = write(tmp_path, rows)
     md = report.render([d], compare=("A", "B"))
-    assert "| camera\u2020 | 6 | 0 | 66.7 | 33.3 | +33.3 |" in md
+    assert "| camera\u2020 | 6 | 0 | 66.67 | 33.33 | +33.33 |" in md
     assert f"| {stats.mcnemar_p(1, 3):.3g} | 3 | 1 |" in md
     assert stats.mcnemar_p(1, 3) == pytest.approx(0.625)
     from bench.errors import BenchError
@@ -144,8 +145,8 @@ def test_unfinished_run_is_marked_provisional_everywhere(tmp_path):
     d = write(tmp_path, rows, manifest=manifest(20060, suite="libero_plus"))
     md = report.render([d], reference="paper")
     assert "/run | p | libero_plus | 42 | 7 / 20060 | 0 | **incomplete** (\u2020) |" in md
-    assert "| p | 100.00\u2020 | 100.00\u2020 |" in md and "| 100.00\u2020 | 100.00\u2020 |" in md
-    assert "| p | measured | 100.00\u2020 |" in md  # beside the paper's numbers too
+    assert "| p | 100.00\u2020\u00a7 | 100.00\u2020\u00a7 |" in md and "| 100.00\u2020\u00a7 | 100.00\u2020\u00a7 |" in md
+    assert "| p | measured | 100.00\u2020\u00a7 |" in md  # beside the paper's numbers too
     assert "provisional" in md
     recs = json.loads(report.render([d], fmt="json"))
     avg = [r for r in recs if r["column"] == "Avg."][0]
@@ -156,6 +157,16 @@ def test_unfinished_run_is_marked_provisional_everywhere(tmp_path):
     assert "\u2020" not in md.split("### LIBERO-Plus")[1] and "| 7 / 7 | 0 | complete |" in md
     recs = json.loads(report.render([d], fmt="json"))
     assert [r for r in recs if r["column"] == "Avg."][0]["final"] is True
+    # seed 43's run of the same config has started and written no row yet: seed 42's numbers
+    # are not yet the mean over the seeds the user asked for
+    write(tmp_path, [], "seed43", manifest(7, suite="libero_plus", seeds=[43]))
+    write(tmp_path, [], "other", manifest(7, policy="q", suite="libero_plus", seeds=[43]))
+    md = report.render([d, tmp_path / "seed43", tmp_path / "other"])
+    assert "| p | 100.00\u2020\u00a7 |" in md and "/seed43 | p | libero_plus | 43 | 0 / 7" in md
+    recs = json.loads(report.render([d, tmp_path / "seed43"], fmt="json"))
+    assert [r for r in recs if r["column"] == "Avg."][0]["final"] is False
+    md = report.render([d, tmp_path / "other"])  # another policy's run: nothing to do with p's
+    assert "\u2020" not in md.split("### LIBERO-Plus")[1]
 
 
 def test_runs_that_differ_in_config_are_separate_rows_and_copies_are_refused(tmp_path):
@@ -166,7 +177,7 @@ def test_runs_that_differ_in_config_are_separate_rows_and_copies_are_refused(tmp
     write(tmp_path, a, "ckA", manifest(4, policy_config={"checkpoint": "/w/a.pt"}))
     write(tmp_path, b, "ckB", manifest(4, policy_config={"checkpoint": "/w/b.pt"}))
     md = report.render([tmp_path])
-    assert "| p (checkpoint=a.pt) | 100.0 |" in md and "| p (checkpoint=b.pt) | 0.0 |" in md
+    assert "| p (checkpoint=a.pt) | 100.00\u00a7 |" in md and "| p (checkpoint=b.pt) | 0.00\u00a7 |" in md
     # Runs that differ only in the step limit share episode keys: still never pooled, and the
     # path order does not matter.
     c = tmp_path / "steps"
@@ -174,7 +185,7 @@ def test_runs_that_differ_in_config_are_separate_rows_and_copies_are_refused(tmp
     write(c, b, "short", manifest(4, max_steps=100))
     for order in ([c / "long", c / "short"], [c / "short", c / "long"]):
         md = report.render(order)
-        assert "| p (max_steps=100) | 0.0 |" in md and "| p (max_steps=400) | 100.0 |" in md
+        assert "| p (max_steps=100) | 0.00\u00a7 |" in md and "| p (max_steps=400) | 100.00\u00a7 |" in md
     # The same run twice (a copy) would double-count: refused.
     write(tmp_path, a, "copy_of_ckA", manifest(4, policy_config={"checkpoint": "/w/a.pt"}))
     with pytest.raises(BenchError, match="is in two run dirs"):
@@ -185,7 +196,7 @@ def test_libero_avg_is_over_the_four_suites_only(tmp_path):
     rows = [row("p", s, 42, 1) for s in report.LIBERO_COLS] + [row("p", "libero_90", 42, 0)]
     md = report.render([write(tmp_path, rows, manifest=manifest(5))])
     assert "| Policy | Spatial | Object | Goal | Long | Avg. | LIBERO-90 |" in md
-    assert "| p | 100.0 | 100.0 | 100.0 | 100.0 | 100.0 | 0.0 |" in md
+    assert "| p | 100.00\u00a7 | 100.00\u00a7 | 100.00\u00a7 | 100.00\u00a7 | 100.00\u00a7 | 0.00\u00a7 |" in md
 
 
 def test_perturbed_columns_are_the_runs_perturbation_specs(tmp_path):
@@ -203,7 +214,7 @@ def test_detail_says_what_the_interval_is_and_has_no_std_for_one_seed(tmp_path):
     rows = [row("p", "libero_goal", 42, int(i < 5)) for i in range(20)]
     md = report.render([write(tmp_path, rows)], detail=True)
     assert "Wilson 95% of the pooled k/n" in md
-    assert "| p | Goal | s42: 25.0 (5/20) | - (one seed) | 5 / 20 | 11.2-46.9 | - (one scene) " \
+    assert "| p | Goal | s42: 25.00 (5/20) | - (one seed) | 5 / 20 | 11.2-46.9 | - (one scene) " \
            "| 0 |" in md
 
 
@@ -276,10 +287,10 @@ def test_compare_mean_over_groups_and_markdown_only(tmp_path):
                 rows.append(r)
     d = write(tmp_path, rows)
     md = report.render([d], compare=("A", "B"))
-    assert "| all (pooled)\u2020 | 110 | 0 | 9.1 | 0.0 | +9.1 |" in md
-    assert "| LIBERO-Plus: mean over the 2 groups (unweighted, as Avg.)\u2020 | 110 | 0 | 50.0 | 0.0 | " \
-           "+50.0 | " \
-           "[+50.0, +50.0]" in md
+    assert "| all (pooled)\u2020 | 110 | 0 | 9.09 | 0.00 | +9.09 |" in md
+    assert "| LIBERO-Plus: mean over the 2 groups (unweighted, as Avg.)\u2020 | 110 | 0 | 50.00 | 0.00 | " \
+           "+50.00 | " \
+           "[+50.00, +50.00]" in md
     lo_hi = stats.stratified_bootstrap([[(1, 0), (0, 0)], [(1, 1)]])
     assert lo_hi[0] == pytest.approx(0.25) and lo_hi[1] <= 0.25 <= lo_hi[2]
     with pytest.raises(BenchError, match="markdown tables only"):
@@ -294,8 +305,8 @@ def test_a_version_one_manifest_does_not_record_splits_a_policy(tmp_path):
     write(tmp_path, [row("p", "libero_spatial", 42, 1)], "old", manifest(1))
     write(tmp_path, [row("p", "libero_object", 42, 0)], "new", new)
     md = report.render([tmp_path])
-    assert "| p (versions.torch=2.13.0) | - | 0.0 |" in md
-    assert "| p (versions.torch=null) | 100.0 | - |" in md
+    assert "| p (versions.torch=2.13.0) | - | 0.00\u00a7 |" in md
+    assert "| p (versions.torch=null) | 100.00\u00a7 | - |" in md
     other = manifest(1)
     other["fingerprint"]["mujoco"] = "3.1.0"  # a version both record, and differs: split
     write(tmp_path, [row("p", "libero_goal", 42, 1)], "other", other)
@@ -312,8 +323,8 @@ def test_runs_whose_checkpoint_contents_differ_are_separate_rows(tmp_path):
         (d / "policy.json").write_text(json.dumps(
             {"name": "p", "files": {"checkpoint": {"size": 10, "sha256_ends": sha}}}))
     md = report.render([tmp_path])
-    assert "| p (versions.file.checkpoint=aaaa) | 100.0 |" in md
-    assert "| p (versions.file.checkpoint=bbbb) | 0.0 |" in md
+    assert "| p (versions.file.checkpoint=aaaa) | 100.00\u00a7 |" in md
+    assert "| p (versions.file.checkpoint=bbbb) | 0.00\u00a7 |" in md
 
 
 def test_seeds_over_different_episodes_are_marked_not_averaged_silently(tmp_path):
@@ -325,7 +336,7 @@ def test_seeds_over_different_episodes_are_marked_not_averaged_silently(tmp_path
     write(tmp_path, [row("p", "libero_spatial", 43, 0)], "s43",
           manifest(1, seeds=[43], tasks=[0]))
     md = report.render([tmp_path])
-    assert "| p | 25.0\u2021 | - | - | - | 25.0*\u2021 |" in md
+    assert "| p | 25.00\u2021\u00a7 | - | - | - | 25.00*\u2021\u00a7 |" in md
     assert "\u2021 its seeds cover different episodes" in md
     recs = json.loads(report.render([tmp_path], fmt="json"))
     cell = [r for r in recs if r["column"] == "libero_spatial" and r["seed"] == "mean"][0]
@@ -336,7 +347,7 @@ def test_seeds_over_different_episodes_are_marked_not_averaged_silently(tmp_path
     b[1]["task_id"] = 1
     write(tmp_path, b, "s43b", manifest(2, seeds=[43]))
     md = report.render([tmp_path / "s42", tmp_path / "s43b"])
-    assert "| p | 25.0 | - | - | - | 25.0* |" in md and "\u2021" not in md
+    assert "| p | 25.00\u00a7 | - | - | - | 25.00*\u00a7 |" in md and "\u2021" not in md
 
 
 def test_protocol_defaults_spelled_out_or_not_are_one_configuration(tmp_path):
@@ -344,7 +355,7 @@ def test_protocol_defaults_spelled_out_or_not_are_one_configuration(tmp_path):
     write(tmp_path, [row("p", "libero_goal", 42, 1)], "a", manifest(1, wait_steps=10))
     write(tmp_path, [row("p", "libero_goal", 43, 0)], "b", manifest(1, seeds=[43]))
     md = report.render([tmp_path])
-    assert "| p | - | - | 50.0 | - | 50.0* |" in md
+    assert "| p | - | - | 50.00\u00a7 | - | 50.00*\u00a7 |" in md
     write(tmp_path, [row("p", "libero_goal", 44, 0)], "c", manifest(1, seeds=[44], wait_steps=0))
     md = report.render([tmp_path])
     assert "| p (wait_steps=0) |" in md and "| p (wait_steps=10) |" in md
@@ -377,9 +388,9 @@ def test_compare_means_are_per_benchmark_over_avgs_columns(tmp_path):
                 r["scene_key"] = f"{dim}{i}"
                 rows.append(r)
     md = report.render([write(tmp_path, rows)], compare=("A", "B"))
-    assert "| LIBERO: mean over the 2 groups (unweighted, as Avg.)\u2020 | 8 | 0 | 100.0 | 0.0 | +100.0" in md
-    assert "| LIBERO-Plus: mean over the 2 groups (unweighted, as Avg.)\u2020 | 8 | 0 | 100.0 | 0.0 |" in md
-    assert "| LIBERO: libero_90\u2020 | 4 | 0 | 0.0 | 100.0 | -100.0 |" in md
+    assert "| LIBERO: mean over the 2 groups (unweighted, as Avg.)\u2020 | 8 | 0 | 100.00 | 0.00 | +100.00" in md
+    assert "| LIBERO-Plus: mean over the 2 groups (unweighted, as Avg.)\u2020 | 8 | 0 | 100.00 | 0.00 |" in md
+    assert "| LIBERO: libero_90\u2020 | 4 | 0 | 0.00 | 100.00 | -100.00 |" in md
 
 
 def test_the_environment_that_produced_the_rows_is_reported(tmp_path):
@@ -404,8 +415,8 @@ def test_the_environment_that_produced_the_rows_is_reported(tmp_path):
     assert env[-1].endswith(" | no manifest: unknown | no manifest: unknown | "
                             "no manifest: unknown | no manifest: unknown |") and "old" in env[-1]
     # the two renderers also keep p's runs apart in the tables, labelled by the renderer
-    assert "| p (versions.gl=llvmpipe (LLVM 15.0.6, 256 bits)) | - | - | 100.0 |" in md
-    assert "| p (versions.gl=NVIDIA H100 80GB HBM3/PCIe/SSE2) | - | - | 100.0 |" in md
+    assert "| p (versions.gl=llvmpipe (LLVM 15.0.6, 256 bits)) | - | - | 100.00\u00a7 |" in md
+    assert "| p (versions.gl=NVIDIA H100 80GB HBM3/PCIe/SSE2) | - | - | 100.00\u00a7 |" in md
     # one renderer, two Mesa builds: the whole string's tail, its pipes made slashes
     m = manifest(1)
     m["fingerprint"].update(gl=gl_cpu.replace("22.3.6", "23.2.1"), robosuite="1.4.0")
@@ -467,8 +478,8 @@ def test_liberoplus_options_split_only_liberoplus_runs(tmp_path):
     write(tmp_path, lib[:1], "libero", manifest(1, suite="libero_goal"))
     write(tmp_path, lib[1:], "libero_q", manifest(1, policy="q", suite="libero_goal"))
     md = report.render([tmp_path], compare=("p", "q"))
-    assert "| p | - | - | - | 100.00 | - | - | - | 100.00* | 100.00* |" in md  # LIBERO-Plus
-    assert "| p | - | - | 100.0 | - |" in md and "| q | - | - | 0.0 | - |" in md  # LIBERO
+    assert "| p | - | - | - | 100.00\u00a7 | - | - | - | 100.00*\u00a7 | 100.00*\u00a7 |" in md  # LIBERO-Plus
+    assert "| p | - | - | 100.00\u00a7 | - |" in md and "| q | - | - | 0.00\u00a7 | - |" in md  # LIBERO
     labels = {r["_label"] for r in report.load([tmp_path])}
     assert labels == {"p", "q"}
     assert "Paired comparison: p - q" in md
@@ -484,14 +495,14 @@ def test_avg_over_columns_with_different_seeds_is_marked_and_not_final(tmp_path)
     rows = [row("p", "libero_spatial", s, 1) for s in (42, 43)] + [row("p", "libero_goal", 42, 0)]
     d = write(tmp_path, rows, "lib", manifest(3, seeds=[42, 43]))
     md = report.render([d])
-    assert "| p | 100.0 | - | 0.0 | - | 50.0*\u2021 |" in md
+    assert "| p | 100.00\u00a7 | - | 0.00\u00a7 | - | 50.00*\u2021\u00a7 |" in md
     assert "\u2021 on Avg.: its columns hold different seeds" in md
     rec = [r for r in json.loads(report.render([d], fmt="json")) if r["column"] == "Avg."][0]
     assert rec["final"] is False
     plus = [row("p", "libero_goal", 42, 1, dimension=dim, plus=True) for dim in ("camera", "noise")]
     d = write(tmp_path, plus, "plus", manifest(2, suite="libero_plus"))
     md = report.render([d])
-    assert "| p | 100.00 | - | - | - | - | 100.00 | - | 100.00* | 100.00* |" in md
+    assert "| p | 100.00\u00a7 | - | - | - | - | 100.00\u00a7 | - | 100.00*\u00a7 | 100.00*\u00a7 |" in md
     assert "\\* Avg. and Pooled over the columns present only." in md
 
 
@@ -524,8 +535,8 @@ def test_compare_counts_left_out_scenes_and_marks_provisional_groups(tmp_path):
     write(tmp_path, a, "a", manifest(5, policy="A", suite="libero_plus"))
     write(tmp_path, b, "b", manifest(4, policy="B", suite="libero_plus"))
     md = report.render([tmp_path], compare=("A", "B"))
-    assert "| camera\u2020 | 1 | 1 | 100.0 | 0.0 | +100.0 |" in md
-    assert "| noise | 2 | 1 | 50.0 | 50.0 | +0.0 |" in md
+    assert "| camera\u2020 | 1 | 1 | 100.00 | 0.00 | +100.00 |" in md
+    assert "| noise | 2 | 1 | 50.00 | 50.00 | +0.00 |" in md
     assert "| all (pooled)\u2020 | 3 | 2 |" in md
     assert "Left out: scenes with an ok row on one side only" in md
 
@@ -550,8 +561,9 @@ def test_the_mean_over_seeds_weighs_seeds_equally_not_episodes(tmp_path):
 
 def test_a_seed_of_only_error_rows_is_not_read_as_a_like_seed(tmp_path):
     """Camera: seed 42 2/4 ok, seed 43 four error rows; noise: both seeds 1/1. The camera
-    cell is seed 42's rate alone, so Avg. (camera of one seed, noise of two) is marked as
-    mixing seeds; a camera seed with 1 ok row and 3 errors is marked as uneven."""
+    cell is seed 42's rate alone beside a two-seed noise cell: the cell itself is marked as
+    uneven (its seed 43 covers no episode), as is one of 1 ok row and 3 errors; the per-seed
+    records keep seed 43, with its errors."""
     def plus(seed, succ, dim, init, status="ok"):
         r = row("p", "libero_goal", seed, succ, status=status, dimension=dim, plus=True,
                 error="policy: boom" if status == "error" else "")
@@ -562,11 +574,16 @@ def test_a_seed_of_only_error_rows_is_not_read_as_a_like_seed(tmp_path):
     rows += [plus(s, 1, "noise", 0) for s in (42, 43)]
     d = write(tmp_path, rows, "a", manifest(10, seeds=[42, 43], suite="libero_plus"))
     t = [t for t in report.build_tables(report.load([d])) if t.title == "LIBERO-Plus"][0]
-    assert t.cell("p", "camera") == 0.5 and t.seeds_differ("p") and not t.final("p")
-    assert not t.uneven("p", "camera") and not t.uneven("p", "noise")
+    assert t.cell("p", "camera") == 0.5 and not t.final("p")
+    assert t.uneven("p", "camera") and not t.uneven("p", "noise")
     md = report.render([d])
-    assert "| p | 50.00\u2020 | - | - | - | - | 100.00 | - | 75.00*\u2020\u2021 |" in md
-    assert "\u2021 on Avg. and Pooled: its columns hold different seeds" in md
+    assert ("| p | 50.00\u2020\u2021\u00a7 | - | - | - | - | 100.00\u00a7 | - | "
+            "75.00*\u2020\u2021\u00a7 |") in md
+    assert "\u2021 its seeds cover different episodes" in md
+    recs = [r for r in json.loads(report.render([d], fmt="json"))
+            if r["table"] == "LIBERO-Plus" and r["column"] == "camera"]
+    assert [(r["seed"], r["episodes"], r["errors"], r["final"]) for r in recs[:2]] == [
+        (42, 4, 0, False), (43, 0, 4, False)]
     rows = [plus(42, s, "camera", i) for i, s in enumerate((1, 1, 0, 0))]
     rows += [plus(43, 1, "camera", 0)] + [plus(43, "", "camera", i, status="error")
                                           for i in (1, 2, 3)]
@@ -602,11 +619,15 @@ def test_a_partial_last_line_and_repeated_ok_rows_are_said_not_dropped_unseen(tm
     assert t.cell("p", "libero_goal") == 0.5
     err = capsys.readouterr().err
     assert "ends in a partial line" in err and "not counted" in err
-    d = write(tmp_path, rows + [row("p", "libero_goal", 42, 0, key="a")], "twice")
+    d = write(tmp_path, rows + [row("p", "libero_goal", 42, 1, key="a")], "twice")
     t = report.build_tables(report.load([d]))[0]
-    assert t.cell("p", "libero_goal") == 0.0  # the latest row of "a"
+    assert t.cell("p", "libero_goal") == 0.5  # a copy of a row is counted once
     err = capsys.readouterr().err
-    assert "more than one ok row for 1 episode(s) (first: a)" in err
+    assert "more than one ok row for 1 episode(s) (first: a), each a copy" in err
+    # two outcomes for one episode (a merged file): neither may silently stand for it
+    d = write(tmp_path, rows + [row("p", "libero_goal", 42, 0, key="a")], "clash")
+    with pytest.raises(BenchError, match="ok rows of different outcomes for 1 episode.*first: a"):
+        report.load([d])
 
 
 def test_the_paper_reference_rows_are_protocol_mds_and_each_avg_is_its_columns_mean():
@@ -659,17 +680,17 @@ def test_compare_pairs_a_scene_across_seeds_as_one_unit(tmp_path):
     md = report.render([write(tmp_path, rows)], compare=("A", "B"))
     d, lo, hi = stats.paired_bootstrap([1, 1, 0] * 2, [0, 1, 0] * 2, clusters=[0, 1, 2] * 2)
     assert (lo, hi) != stats.paired_bootstrap([1, 1, 0] * 2, [0, 1, 0] * 2)[1:]
-    assert f"| camera\u2020 | 6 | 0 | 66.7 | 33.3 | {100 * d:+.1f} | [{100 * lo:+.1f}, " \
-           f"{100 * hi:+.1f}] |" in md
+    assert f"| camera\u2020 | 6 | 0 | 66.67 | 33.33 | {100 * d:+.2f} | [{100 * lo:+.2f}, " \
+           f"{100 * hi:+.2f}] |" in md
     assert "Intervals resample scenes, a scene's seeds together" in md
     # a variant's transform realises other values per seed (the variant column): still one scene
     for r in rows:
         r["variant"] = f'{{"light": {{"seed": {r["seed"]}}}}}'
-    assert f"[{100 * lo:+.1f}, {100 * hi:+.1f}] |" in report.render(
+    assert f"[{100 * lo:+.2f}, {100 * hi:+.2f}] |" in report.render(
         [write(tmp_path, rows, "realised")], compare=("A", "B"))
     # one scene under two seeds: no interval to give
     one = [r for r in rows if r["init_state"] == "0"]
-    assert "| camera\u2020 | 2 | 0 | 100.0 | 0.0 | +100.0 | - (one scene) |" in report.render(
+    assert "| camera\u2020 | 2 | 0 | 100.00 | 0.00 | +100.00 | - (one scene) |" in report.render(
         [write(tmp_path, one, "one")], compare=("A", "B"))
 
 
@@ -691,10 +712,10 @@ def test_compare_weights_seeds_as_the_report_does(tmp_path):
     label = next(p for p in t.policies() if p.startswith("A"))
     assert t.cell(label, "camera") == pytest.approx(0.5)
     assert t.cell(label, "noise") == pytest.approx(0.625)
-    assert "| camera\u2020 | 6 | 0 | 50.0 | 0.0 | +50.0 |" in md
-    assert "| noise\u2020 | 6 | 0 | 62.5 | 0.0 | +62.5 |" in md
-    assert "as Avg.)\u2020 | 12 | 0 | 56.2 | 0.0 | +56.2 |" in md  # (50 + 62.5) / 2
-    assert "| all (pooled)\u2020 | 12 | 0 | 58.3 | 0.0 | +58.3 |" in md  # 7 / 12, pooled
+    assert "| camera\u2020 | 6 | 0 | 50.00 | 0.00 | +50.00 |" in md
+    assert "| noise\u2020 | 6 | 0 | 62.50 | 0.00 | +62.50 |" in md
+    assert "as Avg.)\u2020 | 12 | 0 | 56.25 | 0.00 | +56.25 |" in md  # (50 + 62.5) / 2
+    assert "| all (pooled)\u2020 | 12 | 0 | 58.33 | 0.00 | +58.33 |" in md  # 7 / 12, pooled
     # the interval resamples scenes and averages each resample's seeds the same way
     a = [1, 1, 1, 1, 0, 0]
     seeds = [42] * 4 + [43] * 2
