@@ -729,3 +729,32 @@ def test_compare_weights_seeds_as_the_report_does(tmp_path):
     seeded = stats.paired_bootstrap(even, [0] * 6, clusters=[0, 1, 2] * 2,
                                     seeds=[42] * 3 + [43] * 3)
     assert seeded == stats.paired_bootstrap(even, [0] * 6, clusters=[0, 1, 2] * 2)
+
+
+def test_the_protocol_sizes_behind_the_subset_mark_are_the_official_lists():
+    """§ compares a cell with these: every official LIBERO-Plus variant per dimension, every
+    task's 50 init states per LIBERO suite."""
+    import collections
+
+    from bench.liberoplus import select
+    from bench.suites import suite_tasks
+
+    assert dict(collections.Counter(v["dimension"] for v in select({}, None))) == \
+        report.PLUS_FULL and sum(report.PLUS_FULL.values()) == 10030
+    assert {s: 50 * len(suite_tasks(s)) for s in report.LIBERO_FULL} == report.LIBERO_FULL
+
+
+def test_a_full_suite_has_no_subset_mark_and_one_init_state_short_has(tmp_path):
+    rows = []
+    for t in range(10):
+        for i in range(50):
+            r = row("p", "libero_goal", 42, int(i < 40))
+            r.update(task_id=t, task_name=f"task{t}", init_state=i)
+            rows.append(r)
+    md = report.render([write(tmp_path, rows, "full", manifest(500))])
+    assert "| p | - | - | 80.00 | - | 80.00* |" in md and "\u00a7" not in md
+    rec = [r for r in json.loads(report.render([tmp_path / "full"], fmt="json"))
+           if r["column"] == "libero_goal" and r["seed"] == "mean"][0]
+    assert rec["subset"] is False and rec["final"] is True
+    md = report.render([write(tmp_path, rows[:-1], "short", manifest(499))])
+    assert "| p | - | - | 80.16\u00a7 | - | 80.16*\u00a7 |" in md
