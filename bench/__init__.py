@@ -9,4 +9,4 @@ worker that needs them (see ``bench.render`` and ``bench.env``).
 # shifts, per-scene noise draws, the WAMs' per-seed noise seed, openpi's default seed 7, and
 # observations sampled on upstream's substep, one later than before, per-episode fixture poses,
 # NaN actions counted as failures).
-__version__ = "0.3.0"
+__version__ = "0.4.0"

@@ -19,8 +19,12 @@ Non-obvious behaviours:
   the real image size (upstream after its 2025-11 fix).
 - Randomness (motion angle, fog map, glass shifts, gaussian noise) comes from the episode's frame
   generator, not the global ``np.random``: same episode, same corruption sequence.
-- Glass blur's pixel shuffle is one vectorised gather per iteration; upstream's sequential loop
-  can also move an already-moved pixel again. The shifts' distribution is the same.
+- Glass blur's pixel shuffle reproduces upstream's sequential loop exactly: its "swap" of two
+  numpy views is a copy, ``x[h, w] = x[h + dy, w + dx]``, in loop order (rows, then columns,
+  from the bottom right), so a pixel can take a value already moved earlier in the pass and
+  carry it on. It runs row by row: a row's sources in other rows are read as they stand, and
+  chains within the row (a source to the right, already moved) are followed by pointer
+  jumping. (Before 0.4 it was one gather from the unshuffled image: about a third milder.)
 - Motion blur reimplements ImageMagick's MotionBlurImage kernel (width 2*ceil(radius)+1 taps,
   Gaussian weights exp(-i^2 / 2 sigma^2), offsets rounded along the angle) with cv2.filter2D and
   edge pixels repeated; zoom blur reproduces scipy.ndimage.zoom's corner-aligned mapping with
@@ -158,17 +162,29 @@ def glass_blur(raw: np.ndarray, sev: int, rng, legacy: bool = True) -> np.ndarra
     h, w = raw.shape[:2]
     x = _to_u8(_gauss(raw.astype(np.float32) / 255, sigma))
     hl, wl = (min(224, h), min(224, w)) if legacy else (h, w)
-    rows = np.arange(d + 1, hl - d + 1)  # upstream: range(H - d, d, -1)
-    cols = np.arange(d + 1, wl - d + 1)
-    if rows.size and cols.size:
-        rr, cc = (g.ravel() for g in np.meshgrid(rows, cols, indexing="ij"))
-        dst = rr * w + cc
-        flat = x.reshape(-1, x.shape[2])
+    rows = np.arange(hl - d, d, -1)  # upstream's loop order: range(H - d, d, -1), both axes
+    cols = np.arange(wl - d, d, -1)
+    m = cols.size
+    if rows.size and m:
+        idx = np.arange(m)
         for _ in range(iters):
-            # randint's high bound is exclusive: shifts in [-d, d-1]
-            dxy = rng.integers(-d, d, size=(2, dst.size), dtype=np.int32)
-            src = np.clip(rr + dxy[1], 0, h - 1) * w + np.clip(cc + dxy[0], 0, w - 1)
-            flat[dst] = flat[src]
+            # one (dx, dy) per pixel in loop order; randint's high bound is exclusive: [-d, d-1]
+            dxy = rng.integers(-d, d, size=(rows.size, m, 2), dtype=np.int32)
+            for r, h0 in enumerate(rows):
+                dx, dy = dxy[r, :, 0], dxy[r, :, 1]
+                src_w = np.clip(cols + dx, 0, w - 1)
+                # what each pixel's source holds before this row moves: rows below are already
+                # moved this pass, rows above not yet, this row not yet
+                base = x[np.clip(h0 + dy, 0, h - 1), src_w]
+                # a source in this row to the right (dx > 0) inside the loop is moved before
+                # this pixel: it gives its new value, so follow the chain to its end
+                ptr = np.where((dy == 0) & (dx > 0) & (idx - dx >= 0), idx - dx, idx)
+                while True:
+                    nxt = ptr[ptr]
+                    if np.array_equal(nxt, ptr):
+                        break
+                    ptr = nxt
+                x[h0, cols] = base[ptr]
     return _to_u8(_gauss(x.astype(np.float32) / 255, sigma))
 
 

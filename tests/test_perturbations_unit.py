@@ -288,6 +288,33 @@ def test_brightness_equals_hsv_value_shift():
         assert np.abs(got[y, x] / 255.0 - ref).max() <= 1.5 / 255
 
 
+@pytest.mark.parametrize("sev", [1, 3, 5, 7, 9])
+@pytest.mark.parametrize("legacy", [False, True])
+def test_glass_blur_shuffle_is_upstreams_sequential_loop(sev, legacy):
+    """Upstream's loop, verbatim in its semantics: ``x[h, w], x[h2, w2] = x[h2, w2], x[h, w]``
+    on numpy views is a copy, run pixel by pixel from the bottom right, so a moved value can
+    move again. The harness's row-wise version must give the same pixels from the same
+    draws (its rng's (dx, dy) per pixel in loop order)."""
+    from perturbations.noise import GLASS, _gauss, _to_u8, glass_blur
+
+    img = _scene(240 if legacy else 48, seed=sev)
+    got = glass_blur(img, sev, np.random.default_rng(sev), legacy=legacy)
+    sigma, d, iters = GLASS[sev - 1]
+    x = _to_u8(_gauss(img.astype(np.float32) / 255, sigma))
+    hl = wl = 224 if legacy else img.shape[0]
+    rng = np.random.default_rng(sev)
+    hs, ws = list(range(hl - d, d, -1)), list(range(wl - d, d, -1))
+    for _ in range(iters):
+        dxy = rng.integers(-d, d, size=(len(hs), len(ws), 2), dtype=np.int32)
+        for r, h in enumerate(hs):
+            for c, w in enumerate(ws):
+                dx, dy = dxy[r, c]
+                h2, w2 = h + dy, w + dx
+                x[h, w], x[h2, w2] = x[h2, w2], x[h, w]
+    want = _to_u8(_gauss(x.astype(np.float32) / 255, sigma))
+    assert np.array_equal(got, want)
+
+
 def test_fog_and_glass_size_switch():
     from perturbations.noise import corrupt
 
