@@ -46,11 +46,12 @@ def scene_of(row: dict) -> tuple:
                                       "init_state", "fidelity"))
 
 
-def paired(rows: list[dict], a: str, b: str):
+def paired(rows: list[dict], a: str, b: str, waiting=()):
     """The pairs per group, and per group the scenes left out (a row on one side only, or an
     error row on either) and whether the group is provisional (a run behind it has not
-    finished, or an error row may still be retried into a result); and the pairs whose two
-    episodes ran under different conditions (protocol, step limit), by the two conditions."""
+    finished, or has no row yet: ``waiting``, report.pending; or an error row may still be
+    retried into a result); and the pairs whose two episodes ran under different conditions
+    (protocol, step limit), by the two conditions."""
     a, b = resolve(rows, a), resolve(rows, b)
     if a == b:
         raise BenchError(f"--compare: both sides are {a}; name two different policies (or "
@@ -85,6 +86,8 @@ def paired(rows: list[dict], a: str, b: str):
             unlike[(ca, cb)] += 1
         if any(r.get("_run") is None or r["_run"].complete is not True for r in (ra, rb)):
             provisional.add(g)
+    provisional |= {(table, c) for label, table, cols in waiting if label in (a, b)
+                    for c in cols}
     if not out:
         raise BenchError(f"--compare: {a} and {b} share no episodes (same suite, seeds and "
                          "variants are needed)")
@@ -99,8 +102,8 @@ def _interval(lo: float, hi: float, groups) -> str:
     return f"[{100 * lo:+.2f}, {100 * hi:+.2f}]"
 
 
-def compare_md(rows: list[dict], a: str, b: str) -> str:
-    ps, excluded, provisional, unlike = paired(rows, a, b)
+def compare_md(rows: list[dict], a: str, b: str, waiting=()) -> str:
+    ps, excluded, provisional, unlike = paired(rows, a, b, waiting)
     a, b = resolve(rows, a), resolve(rows, b)
     lines = [f"### Paired comparison: {a} - {b} (same scenes, same seeds)"]
     unlike = {k: n for k, n in unlike.items() if all(k[0]) and all(k[1])}  # both recorded
@@ -159,7 +162,7 @@ def compare_md(rows: list[dict], a: str, b: str) -> str:
         lines.append("Groups with no pair at all: " + ", ".join(
             f"{g[0]}: {g[1]} ({excluded[g]} scenes)" for g in unpaired) + ".")
     if provisional:
-        lines.append(f"{PARTIAL} a run behind the group has not finished, or an error row left a "
-                     "scene out that `--retry-errors` may still run: provisional, not a final "
-                     "comparison.")
+        lines.append(f"{PARTIAL} a run behind the group has not finished (or a run of the same "
+                     "policy and config has no row yet), or an error row left a scene out that "
+                     "`--retry-errors` may still run: provisional, not a final comparison.")
     return "\n".join(lines) + "\n"

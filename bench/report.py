@@ -446,18 +446,28 @@ def _perturbed_column(r: dict) -> str:
     return f"{_suite_name(r['task_suite'])} {what}"
 
 
+def _late(field: str) -> bool:
+    """An identity field a run writes once its first worker is up: the GL implementation it
+    renders with, and policy.json's files and server metadata."""
+    return field in ("versions.gl", "server") or field.startswith("versions.file.")
+
+
 def pending(runs: list[Run]) -> list[tuple[str, str, list[str]]]:
     """(label, table, columns) that a run with no row yet will add to: a run of one policy and
     configuration that has not written its first row (seed 43's sweep, started beside seed 42's
     finished one) leaves every number it will join provisional, not final."""
     out = []
+    labelled = [(o, _flat(o.identity())) for o in runs if o.rows and o.manifest is not None]
     for run in runs:
         if run.rows or run.manifest is None:
             continue
         cfg = run.config
-        ident = {k: cfg.get(k) for k in ("policy", *IDENTITY_KEYS)}
-        labels = {o.rows[0]["_label"] for o in runs if o.rows and o.manifest is not None
-                  and {k: o.config.get(k) for k in ident} == ident}
+        # the identity the labels are made of, protocol defaults filled in; what a run records
+        # only once a worker is up (its GL, the policy's files) it may lack, nothing else
+        mine = _flat(run.identity())
+        labels = {o.rows[0]["_label"] for o, fl in labelled
+                  if all(f in fl and fl[f] == v for f, v in mine.items())
+                  and all(_late(f) for f in set(fl) - set(mine))}
         suite = cfg.get("suite")
         if cfg.get("perturb"):
             continue
@@ -736,7 +746,8 @@ def as_records(tables: list[Table]) -> list[dict]:
     recs = []
     for t in tables:
         for pol in t.policies():
-            sub = {c: t.subset(pol, c) if t.full else None for c in t.shown()}
+            sub = {c: t.subset(pol, c) if t.full and t.seen[pol].get(c) else None
+                   for c in t.shown()}
             for col in t.shown():
                 fin = not t.provisional(pol, col)
                 ok, err = t.counts[pol].get(col, {}), t.err_seed[pol].get(col, {})
@@ -751,7 +762,8 @@ def as_records(tables: list[Table]) -> list[dict]:
                              "subset": sub[col],
                              **_bound_fields(t.bounds(pol, col) if t.errors[pol][col]
                                              else None)})
-            over = any(sub[c] for c in t.columns) if t.full else None
+            over = any(sub[c] for c in t.columns) if t.full and any(
+                sub[c] is not None for c in t.columns) else None
             if t.average:
                 recs.append({"table": t.title, "policy": pol, "column": "Avg.", "seed": "mean",
                              "rate": t.avg(pol), "final": t.final(pol), "subset": over,
@@ -785,7 +797,7 @@ def render(paths, fmt: str = "md", detail: bool = False, compare=None, reference
     if compare:
         from bench.compare import compare_md
 
-        parts.append(compare_md(rows, *compare))
+        parts.append(compare_md(rows, *compare, waiting=pending(runs)))
     if reference:
         from bench.reference import reference_md
 

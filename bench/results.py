@@ -261,6 +261,7 @@ class RunDir:
         self._policy_checked = False  # check_policy accepted a first identity in this process
         self._keys_checked: set[str] = set()  # the same for check_fingerprint_key
         self._resume: dict | None = None  # this start resumes a run: its record, not yet written
+        self.rows_written = 0  # episode rows this start appended
 
     def open(self, config: dict, manifest_extra: dict) -> dict[str, dict]:
         """Lock, check or write the manifest, repair a torn line; return existing rows by key."""
@@ -574,6 +575,7 @@ class RunDir:
     def append(self, row: dict) -> None:
         self._record_resume()
         self._write(self._csv, format_row(row))
+        self.rows_written += 1
 
     def append_attempt(self, row: dict) -> None:
         """An attempt that errored and will be retried: kept for the record, not as a result."""

@@ -165,11 +165,15 @@ def run(cfg: RunConfig, opts: ExecOptions) -> Summary:
         summary.wall_s = time.time() - t0
         return summary
     except BaseException as e:
-        if rd.discard_if_unused():  # a start that failed before any episode leaves nothing
+        removed = rd.discard_if_unused()  # a start that failed before any episode leaves nothing
+        if removed:
             print(f"{opts.out}: removed (no episode was written)", file=sys.stderr)
-            if isinstance(e, KeyboardInterrupt):  # not "finished episodes are saved"
-                raise Interrupted("interrupted before any episode finished; nothing was "
-                                  "saved") from None
+        if isinstance(e, KeyboardInterrupt) and not rd.rows_written:
+            # not "finished episodes are saved": this start saved none
+            raise Interrupted("interrupted before any episode finished; nothing was saved"
+                              if removed else "interrupted before this start finished an "
+                              "episode (no episode row was written); run the same command to "
+                              "resume") from None
         raise
     finally:
         rd.close()

@@ -84,7 +84,7 @@ def test_kill_9_then_resume_completes_exactly_the_missing(tmp_path):
     out = tmp_path / "run"
     args = ["run", "--policy", "random", "--suite", "libero_spatial", "--tasks", "0",
             "--episodes-per-task", "5", "--out", str(out), "--image-size", "64", "--max-steps",
-            "30", "--wait-steps", "2", "--quiet"]
+            "30", "--wait-steps", "2", "--quiet"] + (["--shard", shard] if shard else [])
     proc = subprocess.Popen(bench_cmd(*args), cwd=ROOT, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, start_new_session=True)
     wait_for_rows(out, 2)
@@ -152,7 +152,7 @@ def test_killing_the_parent_alone_takes_its_workers_with_it(tmp_path):
     args = ["run", "--policy", "tests.faulty:HangOncePolicy", "--policy-arg",
             f"marker_dir={tmp_path}", "--suite", "libero_spatial", "--tasks", "0",
             "--episodes-per-task", "2", "--out", str(out), "--image-size", "64", "--max-steps",
-            "30", "--wait-steps", "2", "--quiet"]
+            "30", "--wait-steps", "2", "--quiet"] + (["--shard", shard] if shard else [])
     proc = subprocess.Popen(bench_cmd(*args), cwd=ROOT, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     deadline = time.time() + 240
@@ -178,19 +178,22 @@ def test_killing_the_parent_alone_takes_its_workers_with_it(tmp_path):
     assert not alive
 
 
-@pytest.mark.parametrize("bad_init, line", [
-    (0, "error: interrupted before any episode finished; nothing was saved"),
-    (1, "interrupted: finished episodes are saved; run the same command to resume")])
-def test_ctrl_c_is_one_line_and_takes_the_workers(tmp_path, bad_init, line):
+@pytest.mark.parametrize("bad_init, shard, line", [
+    (0, "", "error: interrupted before any episode finished; nothing was saved"),
+    (0, "0/2", "error: interrupted before this start finished an episode (no episode row was "
+     "written); run the same command to resume"),
+    (1, "", "interrupted: finished episodes are saved; run the same command to resume")])
+def test_ctrl_c_is_one_line_and_takes_the_workers(tmp_path, bad_init, shard, line):
     """Ctrl-C signals the whole process group, workers included: the parent says so once, no
-    worker prints a traceback, and they are gone. Its line promises a resume only where an
-    episode was saved (the hang is in the first episode, or in the second)."""
+    worker prints a traceback, and they are gone. Its line says an episode was saved only
+    where one was (the hang is in the first episode, or in the second); a shard keeps its dir
+    (a sibling may share it)."""
     out = tmp_path / "run"
     args = ["run", "--policy", "tests.faulty:HangOncePolicy", "--policy-arg",
             f"marker_dir={tmp_path}", "--policy-arg", f"bad_init={bad_init}", "--suite",
             "libero_spatial", "--tasks", "0",
             "--episodes-per-task", "2", "--out", str(out), "--image-size", "64", "--max-steps",
-            "30", "--wait-steps", "2", "--quiet"]
+            "30", "--wait-steps", "2", "--quiet"] + (["--shard", shard] if shard else [])
     proc = subprocess.Popen(bench_cmd(*args), cwd=ROOT, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
     deadline = time.time() + 240
@@ -205,7 +208,7 @@ def test_ctrl_c_is_one_line_and_takes_the_workers(tmp_path, bad_init, line):
     assert proc.returncode == 130, err
     assert "Traceback" not in err and "Exception ignored" not in err, err
     assert [ln for ln in err.splitlines() if "interrupted" in ln] == [line], err
-    assert out.exists() == bool(bad_init), err
+    assert out.exists() == bool(bad_init or shard), err
     assert "KeyboardInterrupt" not in err and "EGL" not in err, err
     assert not [w for w in workers if Path(f"/proc/{w}").exists()
                 and "spawn_main" in Path(f"/proc/{w}/cmdline").read_text()]

@@ -167,6 +167,33 @@ def test_unfinished_run_is_marked_provisional_everywhere(tmp_path):
     assert [r for r in recs if r["column"] == "Avg."][0]["final"] is False
     md = report.render([d, tmp_path / "other"])  # another policy's run: nothing to do with p's
     assert "\u2020" not in md.split("### LIBERO-Plus")[1]
+    # matched on the identity the labels use: a protocol default spelled out is the same
+    # config, another prompt source or mujoco is not (its rows will get a label of their own)
+    write(tmp_path, [], "spelled", manifest(7, suite="libero_plus", seeds=[43], wait_steps=10))
+    off = manifest(7, suite="libero_plus", seeds=[43], extra={"prompt_source": "official"})
+    write(tmp_path, [], "official", off)
+    oldmj = manifest(7, suite="libero_plus", seeds=[43])
+    oldmj["fingerprint"]["mujoco"] = "3.1.0"
+    write(tmp_path, [], "mujoco", oldmj)
+    for name, marked in (("spelled", True), ("official", False), ("mujoco", False)):
+        md = report.render([d, tmp_path / name])
+        assert ("| p | 100.00\u2020\u00a7 |" in md) is marked, name
+        assert "| -\u2020 |" not in md, name
+    # the paired comparison of the same numbers says so too
+    for r in rows:
+        r["scene_key"] = "scene-" + r["dimension"]
+    write(tmp_path, rows, "p42", manifest(7, suite="libero_plus"))
+    d = tmp_path / "p42"
+    q = [dict(r, policy="q", episode_key=r["episode_key"] + "q") for r in rows]
+    write(tmp_path, q, "q42", manifest(7, policy="q", suite="libero_plus"))
+    md = report.render([d, tmp_path / "q42", tmp_path / "seed43"], compare=("p", "q"))
+    assert "| camera\u2020 | 1 | 0 |" in md and "has no row yet" in md
+    assert "| camera | 1 | 0 |" in report.render([d, tmp_path / "q42"], compare=("p", "q"))
+    # a column without rows has no subset to say (None), beside one with rows (True)
+    write(tmp_path, rows[:1], "camera_only", manifest(1, suite="libero_plus"))
+    recs = {r["column"]: r["subset"] for r in json.loads(report.render(
+        [tmp_path / "camera_only"], fmt="json")) if r["seed"] == "mean"}
+    assert recs["camera"] is True and recs["robot"] is None and recs["Avg."] is True
 
 
 def test_runs_that_differ_in_config_are_separate_rows_and_copies_are_refused(tmp_path):
