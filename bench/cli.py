@@ -341,9 +341,21 @@ def _refuse_empty(parser: argparse.ArgumentParser, a) -> None:
             raise BenchError(f"{name} is empty; give a value or leave it out")
 
 
+def _negative_values(argv: list[str]) -> list[str]:
+    """``--shard -1/2``: argparse reads a value starting with "-" as an option and says only
+    "expected one argument"; joined as ``--shard=-1/2`` it reaches the check that says why."""
+    out: list[str] = []
+    for x in argv:
+        if out and out[-1] == "--shard" and re.match(r"-\d", x):
+            out[-1] = f"--shard={x}"
+        else:
+            out.append(x)
+    return out
+
+
 def main(argv=None) -> int:
     parser = build_parser()
-    a = parser.parse_args(argv)
+    a = parser.parse_args(_negative_values(list(sys.argv[1:] if argv is None else argv)))
     try:
         _refuse_empty(parser, a)
         return COMMANDS[a.cmd](a)

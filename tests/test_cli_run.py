@@ -119,6 +119,7 @@ def test_kill_9_then_resume_completes_exactly_the_missing(tmp_path):
     (["--suite", "libero_plus", "--dimensions", "camera,camera"], "camera more than once"),
     (["--ray-address", "127.0.0.1:6379"], "need --executor ray"),
     (["--envs-per-worker", "0"], "--envs-per-worker must be >= 1"),
+    (["--shard", "-1/2"], "--shard must be I/N with 0 <= I < N, got '-1/2'"),
     (["--seed-list", "-1"], "seeds must be in 0..4294967295, got -1"),
     (["--seed-list", "5000000000"], "seeds must be in 0..4294967295"),
     # "" is refused, never read as "not given" (all tasks, the default seeds)
