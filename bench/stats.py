@@ -1,9 +1,9 @@
-"""Small, exact statistics for success rates (pure functions; numpy only in ``cell_interval``)."""
+"""Small, exact statistics for success rates (pure functions; the bootstraps resample with numpy:
+a LIBERO-Plus comparison has ~10,000 scenes per side)."""
 
 from __future__ import annotations
 
 import math
-import random
 
 
 def wilson(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -80,21 +80,30 @@ def _value(units: list[tuple]) -> float:
     return mean(s / n for s, n in tot if n)
 
 
-def _resample(units: list[tuple], rng: random.Random) -> float:
-    m = len(units)
-    if not isinstance(units[0][0], tuple):  # one pooled (sum, n) per unit
-        s, n = 0, 0
-        for _ in range(m):
-            us, un = units[rng.randrange(m)]
-            s, n = s + us, n + un
-        return s / n
-    pick = [rng.randrange(m) for _ in range(m)]
+def _boot(units: list[tuple], rng, n_boot: int):
+    """The statistic (``_value``) of ``n_boot`` resamples of the units, drawn with replacement,
+    as a numpy array: the pooled mean, or the mean over seeds of each seed's mean (a seed no
+    drawn unit has pairs of is left out of that resample's mean)."""
+    import numpy as np
+
+    arr = np.array(units, dtype=np.int64)  # (m, 2) pooled, or (m, seeds, 2)
+    m = len(arr)
     out = []
-    for j in range(len(units[0])):  # per seed: its sums over the drawn units
-        n = sum(units[i][j][1] for i in pick)
-        if n:
-            out.append(sum(units[i][j][0] for i in pick) / n)
-    return mean(out)
+    for start in range(0, n_boot, 200):
+        idx = rng.integers(0, m, size=(min(200, n_boot - start), m))
+        tot = arr[idx].sum(axis=1)  # (b, 2) or (b, seeds, 2)
+        if arr.ndim == 3:
+            with np.errstate(invalid="ignore", divide="ignore"):
+                rates = tot[..., 0] / tot[..., 1]
+            out.append(np.nanmean(rates, axis=1))
+        else:
+            out.append(tot[:, 0] / tot[:, 1])
+    return np.concatenate(out)
+
+
+def _interval(boots, n_boot: int) -> tuple[float, float]:
+    """The 95% percentile interval of sorted bootstrap statistics."""
+    return float(boots[int(0.025 * n_boot)]), float(boots[int(0.975 * n_boot) - 1])
 
 
 def _one_seed(seeds):
@@ -110,11 +119,12 @@ def paired_bootstrap(a: list[int], b: list[int], n_boot: int = 2000, seed: int =
     n = len(a)
     if n == 0:
         return (float("nan"), float("nan"), float("nan"))
+    import numpy as np
+
     d = [x - y for x, y in zip(a, b)]
     units = _units(d, clusters, _one_seed(seeds))
-    rng = random.Random(seed)
-    boots = sorted(_resample(units, rng) for _ in range(n_boot))
-    return (_value(units), boots[int(0.025 * n_boot)], boots[int(0.975 * n_boot) - 1])
+    boots = np.sort(_boot(units, np.random.default_rng(seed), n_boot))
+    return (_value(units), *_interval(boots, n_boot))
 
 
 def stratified_bootstrap(groups: list[list[tuple]], n_boot: int = 2000, seed: int = 0):
@@ -128,10 +138,12 @@ def stratified_bootstrap(groups: list[list[tuple]], n_boot: int = 2000, seed: in
     units = [_units([p[0] - p[1] for p in g], [p[2] for p in g] if len(g[0]) > 2 else None,
                     _one_seed([p[3] for p in g]) if len(g[0]) > 3 else None)
              for g in groups]
-    rng = random.Random(seed)
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
     est = sum(_value(u) for u in units) / len(units)
-    boots = sorted(sum(_resample(u, rng) for u in units) / len(units) for _ in range(n_boot))
-    return (est, boots[int(0.025 * n_boot)], boots[int(0.975 * n_boot) - 1])
+    boots = np.sort(sum(_boot(u, rng, n_boot) for u in units) / len(units))
+    return (est, *_interval(boots, n_boot))
 
 
 def cell_interval(xs, clusters, seeds, n_boot: int = 2000, seed: int = 0):
@@ -141,24 +153,9 @@ def cell_interval(xs, clusters, seeds, n_boot: int = 2000, seed: int = 0):
     import numpy as np
 
     units = _units(list(xs), clusters, _one_seed(seeds))
-    m = len(units)
-    if m < 2:
+    if len(units) < 2:
         return None
-    rng = np.random.default_rng(seed)
-    per_seed = isinstance(units[0][0], tuple)
-    arr = np.array(units, dtype=np.int64)  # (m, 2) pooled, or (m, seeds, 2)
-    boots = []
-    for start in range(0, n_boot, 200):
-        idx = rng.integers(0, m, size=(min(200, n_boot - start), m))
-        tot = arr[idx].sum(axis=1)  # (b, 2) or (b, seeds, 2)
-        if per_seed:
-            with np.errstate(invalid="ignore", divide="ignore"):
-                rates = tot[..., 0] / tot[..., 1]
-            boots.append(np.nanmean(rates, axis=1))
-        else:
-            boots.append(tot[:, 0] / tot[:, 1])
-    b = np.sort(np.concatenate(boots))
-    return float(b[int(0.025 * n_boot)]), float(b[int(0.975 * n_boot) - 1])
+    return _interval(np.sort(_boot(units, np.random.default_rng(seed), n_boot)), n_boot)
 
 
 def mcnemar_p(b_only: int, a_only: int) -> float:
@@ -167,5 +164,8 @@ def mcnemar_p(b_only: int, a_only: int) -> float:
     if n == 0:
         return 1.0
     k = min(a_only, b_only)
-    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2 ** n
-    return min(1.0, 2 * tail)
+    c = tail = 1  # C(n, 0); each next C(n, i) from the last, exactly (math.comb anew is slow)
+    for i in range(1, k + 1):
+        c = c * (n - i + 1) // i
+        tail += c
+    return min(1.0, 2 * (tail / 2 ** n))
