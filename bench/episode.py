@@ -4,14 +4,20 @@ Non-obvious behaviours:
 - The first ``wait_steps`` steps send the no-op action while objects settle; the policy is not
   asked and success is not checked (as openpi and Fast-WAM do). They do not count in ``steps``.
 - The policy returns a chunk; the first ``replan_steps`` rows are executed, then it is asked again.
-  A shorter chunk is executed whole and the policy asked sooner; the row is flagged
-  ``short_chunk`` (the protocol's replan did not hold for it).
+  A shorter chunk is executed whole and the policy asked sooner (Fast-WAM's loop); the row is
+  flagged ``short_chunk`` (the protocol's replan did not hold for it). With ``strict_chunks``
+  (openpi's loop, which asserts the chunk has ``replan_steps`` rows and counts the episode it
+  cannot finish as failed) the episode ends there, unsuccessful, as ``invalid_action``.
 - Success is the env's ``done`` (the BDDL goal holds); ``steps`` counts policy-driven steps.
 - Any exception is re-raised as EpisodeError tagged by phase, so the runner records an infra
   error instead of a policy failure; except a chunk with NaN or inf in it, which is the policy's
   own failure (upstream's loop counts an episode it cannot finish as failed): the episode ends
-  there, unsuccessful, with ``invalid_action`` in the outcome. A chunk of the wrong shape is a
-  configuration error (the wrong policy for this env) and stays an error, loudly.
+  there, unsuccessful, with ``ended=("invalid_action", why)`` in the outcome. So does a policy
+  step after which the simulation is unstable (NaN state, MuJoCo's bad qacc/qpos/qvel: the
+  policy drove it there; MuJoCo resets the scene and upstream's loop runs on to a failure), as
+  ``ended=("sim_unstable", why)``; instability in the reset or the wait steps, before the
+  policy acted, stays an infra error. A chunk of the wrong shape is a configuration error (the
+  wrong policy for this env) and stays an error, loudly.
 """
 
 from __future__ import annotations
@@ -55,7 +61,8 @@ def check_chunk(chunk) -> np.ndarray:
     return a
 
 
-def episode_steps(env, policy, spec, init_state, perturbations=(), recorder=None):
+def episode_steps(env, policy, spec, init_state, perturbations=(), recorder=None,
+                  strict_chunks: bool = False):
     """Yields an observation whenever an action chunk is needed and expects it via ``send``.
 
     Returns (StopIteration.value) the outcome dict. ``policy`` is only used for ``reset`` and
@@ -88,6 +95,11 @@ def episode_steps(env, policy, spec, init_state, perturbations=(), recorder=None
     plan: collections.deque = collections.deque()
     steps, success = 0, False
     short = None  # the fewest rows of a chunk shorter than replan_steps: replanned sooner
+
+    def ended(kind: str, why: str) -> dict:  # the policy's own failure: counted, and said why
+        return {"success": 0, "steps": steps, "instruction": instruction,
+                "wall_s": round(time.perf_counter() - t0, 3), "ended": (kind, why),
+                "short_chunk": short}
     while steps < spec.max_steps:
         if not plan:
             if policy.needs_images:
@@ -96,15 +108,23 @@ def episode_steps(env, policy, spec, init_state, perturbations=(), recorder=None
             try:
                 chunk = check_chunk((yield obs))
             except InvalidAction as e:
-                return {"success": 0, "steps": steps, "instruction": instruction,
-                        "wall_s": round(time.perf_counter() - t0, 3),
-                        "invalid_action": e.message, "short_chunk": short}
+                return ended("invalid_action", e.message)
             if len(chunk) < spec.replan_steps:
+                if strict_chunks:
+                    return ended("invalid_action", f"the chunk has {len(chunk)} actions, fewer "
+                                 f"than replan_steps {spec.replan_steps} (this protocol's loop "
+                                 "asserts it; --replan-steps N replans sooner)")
                 short = len(chunk) if short is None else min(short, len(chunk))
             plan.extend(chunk[: spec.replan_steps])
         action = plan.popleft()
-        obs, _, done, _, _ = _phase("step", env.step, action, bool(recorder) or
-                                    (query_images and not plan and steps + 1 < spec.max_steps))
+        try:
+            obs, _, done, _, _ = _phase("step", env.step, action, bool(recorder) or
+                                        (query_images and not plan and steps + 1 < spec.max_steps))
+        except EpisodeError as e:
+            if e.phase != "sim_unstable":
+                raise
+            steps += 1
+            return ended("sim_unstable", e.message)
         steps += 1
         if recorder:
             _phase("render", recorder.add, _phase("render", env.images))
@@ -115,8 +135,9 @@ def episode_steps(env, policy, spec, init_state, perturbations=(), recorder=None
             "wall_s": round(time.perf_counter() - t0, 3), "short_chunk": short}
 
 
-def run_episode(env, policy, spec, init_state, perturbations=(), recorder=None) -> dict:
-    gen = episode_steps(env, policy, spec, init_state, perturbations, recorder)
+def run_episode(env, policy, spec, init_state, perturbations=(), recorder=None,
+                strict_chunks: bool = False) -> dict:
+    gen = episode_steps(env, policy, spec, init_state, perturbations, recorder, strict_chunks)
     policy_s = 0.0
     try:
         obs = next(gen)

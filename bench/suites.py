@@ -34,6 +34,9 @@ class Protocol:
     replan_steps: int
     #: the first run seed (``--seeds N`` runs seed, seed + 1, ...)
     seed: int = 42
+    #: a chunk shorter than replan_steps fails the episode (openpi's loop asserts its length);
+    #: otherwise it runs whole and the policy is asked sooner (Fast-WAM's loop)
+    strict_chunks: bool = False
 
     def limit(self, task_suite: str) -> int:
         return self.max_steps[task_suite]
@@ -47,6 +50,7 @@ PROTOCOLS = {
         wait_steps=10,
         replan_steps=5,
         seed=7,  # openpi's examples/libero/main.py
+        strict_chunks=True,
     ),
     "fastwam": Protocol(
         "fastwam",

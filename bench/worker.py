@@ -63,6 +63,9 @@ class Worker:
 
         self.policy = policy if policy is not None else make_policy(policy_name, policy_config)
         self.protocol = protocol
+        from bench.suites import get_protocol
+
+        self.strict_chunks = get_protocol(protocol).strict_chunks
         served = (getattr(self.policy, "server_metadata", None) or {}).get("protocol")
         if wid == 0 and isinstance(served, str) and served != protocol:
             print(f"warning: the server's policy declares the {served!r} protocol but this run "
@@ -164,7 +167,7 @@ class Worker:
                 except Exception as e:  # e.g. the videos dir cannot be written
                     raise EpisodeError("render", f"video: {type(e).__name__}: {e}") from None
             st["gen"] = episode_steps(env, self.policy, spec, self.init_state(spec), perts,
-                                      st["recorder"])
+                                      st["recorder"], strict_chunks=self.strict_chunks)
             self.advance(st, None)
             if perts:  # after_reset may record what it realised in the scene (placed objects)
                 row["variant"] = canonical_json({p.name: r for p, r in perts})
@@ -179,13 +182,16 @@ class Worker:
         except StopIteration as stop:
             st["obs"] = None
             out = dict(stop.value)
-            invalid = out.pop("invalid_action", None)
+            ended = out.pop("ended", None)
             short = out.pop("short_chunk", None)
             # policy_s: the worker's timing of the calls that answered this episode
             st["row"].update(out, status="ok", error="", policy_s=round(st["policy_s"], 3))
-            if invalid:  # a failure the policy caused: counted, and said why
-                st["row"]["error"] = f"invalid_action: {invalid}"
-                self.flag(st["row"], "invalid_action")
+            if ended:  # a failure the policy caused: counted, and said why
+                kind, why = ended
+                st["row"]["error"] = f"{kind}: {why}"[:500]
+                self.flag(st["row"], kind)
+                if kind == "sim_unstable":  # its simulator state is garbage: build it anew
+                    self.drop_env(st["spec"], st["slot"], st.get("scene"))
             if short is not None:  # its chunks were shorter than the protocol's replan
                 self.flag(st["row"], "short_chunk")
             if st["recorder"]:

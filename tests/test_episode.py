@@ -82,6 +82,44 @@ def test_short_chunk_is_requeried_and_said():
     assert run_episode(FakeEnv(), CountingPolicy(chunk=5), spec(), None)["short_chunk"] is None
 
 
+def test_a_short_chunk_fails_the_episode_where_the_protocol_asserts_its_length():
+    """openpi's loop asserts a chunk has replan_steps actions and counts the episode it cannot
+    finish as failed: under strict_chunks the episode ends there, a failure said why."""
+    env, pol = FakeEnv(), CountingPolicy(chunk=2)
+    out = run_episode(env, pol, spec(max_steps=6), None, strict_chunks=True)
+    assert pol.calls == 1 and out["success"] == 0 and out["steps"] == 0
+    assert out["ended"][0] == "invalid_action" and "2 actions, fewer than replan_steps 5" in \
+        out["ended"][1] and len(env.actions) == 3  # the wait steps only
+    out = run_episode(FakeEnv(), CountingPolicy(chunk=5), spec(), None, strict_chunks=True)
+    assert "ended" not in out and out["steps"] == 12
+
+
+class UnstableEnv(FakeEnv):
+    """The simulator goes unstable at one step (counting wait steps), as env.step reports it."""
+
+    def __init__(self, at):
+        super().__init__()
+        self.at = at
+
+    def step(self, a, render=False):
+        out = super().step(a, render)
+        if len(self.actions) == self.at:
+            raise EpisodeError("sim_unstable", "MuJoCo warning mjWARN_BADQACC")
+        return out
+
+
+def test_instability_after_a_policy_step_is_a_failure_before_it_an_infra_error():
+    """The policy drove the scene unstable: a failed episode, as upstream's loop runs on from
+    MuJoCo's reset to a failure. In the wait steps, before the policy acted: the scene's own
+    fault, an infra error (retried, never counted)."""
+    out = run_episode(UnstableEnv(at=3 + 4), CountingPolicy(), spec(), None)
+    assert out["success"] == 0 and out["steps"] == 4
+    assert out["ended"] == ("sim_unstable", "MuJoCo warning mjWARN_BADQACC")
+    with pytest.raises(EpisodeError) as e:
+        run_episode(UnstableEnv(at=2), CountingPolicy(), spec(), None)
+    assert e.value.phase == "sim_unstable"
+
+
 @pytest.mark.parametrize("bad, msg", [(np.zeros((3, 6)), "shape"), (np.full((2, 7), np.nan), "NaN"),
                                       (np.zeros((0, 7)), "shape"),
                                       ({"actions": np.zeros((5, 7))}, "array of numbers, got dict"),
@@ -101,7 +139,7 @@ def test_a_nan_chunk_ends_the_episode_as_a_failure():
     pol = NaNAfterTwo(chunk=2)
     out = run_episode(FakeEnv(), pol, spec(max_steps=10), init_state=None)
     assert out["success"] == 0 and out["steps"] == 4 and pol.calls == 3
-    assert out["invalid_action"] == "action chunk contains NaN or inf"
+    assert out["ended"] == ("invalid_action", "action chunk contains NaN or inf")
 
 
 def test_policy_exception_is_tagged():
