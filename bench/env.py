@@ -218,7 +218,16 @@ class LiberoEnv:
             return
         seed = 0 if seed is None else seed
         np.random.seed([x % 2**32 for x in seed] if isinstance(seed, (list, tuple)) else seed % 2**32)
-        placements = e.placement_initializer.sample()
+        from robosuite.utils.errors import RandomizationError
+
+        for _ in range(1000):  # LIBERO's reset retries a sample that found no free spot
+            try:
+                placements = e.placement_initializer.sample()
+                break
+            except RandomizationError:
+                continue  # the next draws of the same stream: still a function of the episode
+        else:
+            raise EpisodeError("reset", "no placement of the fixtures in 1000 samples")
         m = self.sim.model
         for pos, quat, obj in placements.values():
             if obj.name in e.fixtures_dict:

@@ -3,6 +3,8 @@
 import numpy as np
 import pytest
 
+from bench.errors import EpisodeError
+
 pytestmark = pytest.mark.sim
 
 
@@ -170,4 +172,30 @@ def test_fixtures_vary_by_episode_and_follow_the_fixture_seed():
 
     a = fixtures([7, 1, 4, 0])
     assert np.array_equal(a, fixtures([7, 1, 4, 0])) and not np.array_equal(a, fixtures([7, 1, 4, 1]))
+    # a sample that finds no free spot is drawn again, as LIBERO's reset retries it: from the
+    # same stream, so the episode still gets one pose (here the stream's third draw)
+    from robosuite.utils.errors import RandomizationError
+
+    sampler = env._env.env.placement_initializer
+    real, calls = sampler.sample, []
+
+    def flaky():
+        calls.append(1)
+        out = real()
+        if len(calls) < 3:
+            raise RandomizationError("no free spot")
+        return out
+
+    sampler.sample = flaky
+    env._place_fixtures([7, 1, 4, 0])
+    assert len(calls) == 3 and not np.array_equal(a, env.model.body_pos)
+
+    def never():
+        raise RandomizationError("no free spot")
+
+    sampler.sample = never
+    with pytest.raises(EpisodeError, match="no placement of the fixtures in 1000 samples"):
+        env._place_fixtures([7, 1, 4, 0])
+    sampler.sample = real
+    assert np.array_equal(a, fixtures([7, 1, 4, 0]))
     env.close()
