@@ -33,6 +33,8 @@ from policies import codec
 from policies.base import EpisodeInfo, Policy
 from policies.wam import proprio_state
 
+#: exchanges in a row with no reply in time (each after its timeout) before the run stops
+SILENT_LIMIT = 3
 DEFAULT_KEYS = {"image_key": "observation/image", "wrist_key": "observation/wrist_image",
                 "state_key": "observation/state", "prompt_key": "prompt"}
 
@@ -133,6 +135,12 @@ class RemotePolicy(Policy):
         #: a wait that ran out: later connects (every episode's reset) do not wait again until
         #: one succeeds, so a server that died mid-run costs each episode seconds, not minutes
         self._waiting_said = self._fresh = self._gave_up = False
+        #: a reply came in this process (the server has compiled: a reconnect to it is not
+        #: given the connect wait again, unless it was down and came back)
+        self._replied = False
+        #: exchanges in a row that got no reply in time (a stuck server): at SILENT_LIMIT the
+        #: run stops, instead of each later episode waiting out its timeouts
+        self._silent, self._silent_s = 0, 0.0
         self.url, self.keys = url, (image_key, wrist_key, state_key, prompt_key)
         self.api_key = api_key or os.environ.get("BENCH_API_KEY") or None
         self.send_size, self.timeout = int(send_size), float(timeout)
@@ -172,6 +180,7 @@ class RemotePolicy(Policy):
 
         last: Exception | None = None
         start, attempt, waited = time.monotonic(), 0, False
+        down = False  # a try found no server listening: one that comes back compiles anew
         while True:
             if attempt:
                 delay = min(5.0, max(0.05, self.backoff * 2 ** min(attempt - 1, 16)))
@@ -201,7 +210,9 @@ class RemotePolicy(Policy):
                                      "a new --out")
                 self._conn, self.server_metadata, self._connected_once = conn, md, True
                 self._waiting_said = self._gave_up = False  # a later outage is waited for
-                self._fresh = True  # its first reply may wait for a compile (see act)
+                # its first reply may wait for a compile (see act): the first server of this
+                # process, or one that was down; never one that already sat out such a wait
+                self._fresh = (not self._replied or down) and not self._silent
                 return
             except InvalidStatus as e:
                 if _not_up(e):  # 5xx: a proxy before a server not up yet
@@ -215,11 +226,28 @@ class RemotePolicy(Policy):
                 raise
             except codec.DecodeError as e:
                 raise BenchError(f"server {self.url} sent malformed metadata: {e}") from None
-            except Exception as e:  # refused, reset, timeout: retry
+            except TimeoutError as e:  # no handshake or metadata in time: stuck, or unreachable
+                self._no_reply(time.monotonic() - start)
+                raise EpisodeError("policy", f"server {self.url} did not complete a connection in "
+                                             f"{self.timeout:g} s ({e}): is it stuck, or "
+                                             "unreachable?") from None
+            except Exception as e:  # refused, reset: retry
                 last = e
+                down = down or _not_up(e)
         raise EpisodeError("policy", f"cannot connect to {self.url} after {attempt} tries in "
                                      f"{time.monotonic() - start:.0f} s ({type(last).__name__}: "
                                      f"{last}); is the server running?")
+
+    def _no_reply(self, waited_s: float) -> None:
+        """One more exchange in a row without a reply; at SILENT_LIMIT the run stops: every
+        later episode would wait out the same timeouts (hours over a suite)."""
+        self._silent += 1
+        self._silent_s += waited_s
+        if self._silent >= SILENT_LIMIT:
+            raise RunStopped(f"the policy server at {self.url} has not answered {self._silent} "
+                             f"times in a row ({self._silent_s:.0f} s without a reply): it is "
+                             "stuck or overloaded. The rows so far are kept: restart it (or raise "
+                             "the policy arg timeout), then rerun the same command to resume")
 
     def _drop(self) -> None:
         if self._conn is not None:
@@ -267,7 +295,13 @@ class RemotePolicy(Policy):
                 timer.cancel()
             reply = conn.recv(timeout=limit)
             self._fresh = False
-        except (ConnectionClosed, OSError, TimeoutError) as e:
+        except TimeoutError:
+            self._drop()
+            self._fresh = False
+            self._no_reply(limit)
+            raise EpisodeError("policy", f"server {self.url} sent no reply in {limit:g} s; the "
+                                         "episode will be retried after reconnecting") from None
+        except (ConnectionClosed, OSError) as e:
             self._drop()
             rcvd, sent = getattr(e, "rcvd", None), getattr(e, "sent", None)
             server_first = rcvd is not None and (sent is None or getattr(e, "rcvd_then_sent", 0))
@@ -280,6 +314,7 @@ class RemotePolicy(Policy):
                                              f"{self.max_frame}") from None
             raise EpisodeError("policy", f"lost connection to {self.url} ({type(e).__name__}: "
                                          f"{e}); the episode will be retried after reconnecting")
+        self._replied, self._silent, self._silent_s = True, 0, 0.0
         if isinstance(reply, str):
             # openpi's server sends its traceback, then closes (1011): reconnect next time
             self._drop()

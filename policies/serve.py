@@ -189,7 +189,7 @@ class PolicyServer:
         try:
             actions, ms, n = await self.batcher.submit(obs)
             actions = np.asarray(actions, dtype=np.float64)
-        except Exception:
+        except (Exception, RunStopped):  # a relayed remote's RunStopped reaches its client too
             return "error in policy inference:\n" + traceback.format_exc(limit=5)
         if actions.ndim == 1 and actions.shape[0] == 7:
             actions = actions[None]

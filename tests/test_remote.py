@@ -348,8 +348,73 @@ def test_a_connections_first_reply_may_take_the_connect_wait_later_ones_the_time
     try:
         pol = remote(srv.url, timeout=1, connect_wait=10)
         assert pol.act(env_obs()).shape == (5, 7)
-        with pytest.raises(EpisodeError, match="lost connection .*TimeoutError"):
+        with pytest.raises(EpisodeError, match="sent no reply in 1 s"):
             pol.act(env_obs())
+    finally:
+        srv.stop()
+
+
+def test_a_stuck_server_costs_its_timeouts_once_then_the_run_stops():
+    """A server that takes connections and never replies: the first exchange gets the connect
+    wait (it may be compiling), reconnects to it get the per-reply timeout (a reconnect to a
+    server that replied before, or sat out that wait, is not compiling), and the third
+    exchange in a row with no reply stops the run (RunStopped), rather than every later
+    episode waiting out its timeouts."""
+    import threading
+    import time
+
+    done = threading.Event()
+
+    def handler(conn):
+        conn.send(codec.encode({"name": "fake"}))
+        conn.recv()
+        done.wait(30)
+
+    srv = FakeServer(handler)
+    try:
+        pol = remote(srv.url, timeout=0.5, connect_wait=2)
+        waits = []
+        for _ in range(2):
+            t = time.monotonic()
+            with pytest.raises(EpisodeError, match="sent no reply in"):
+                pol.act(env_obs())
+            waits.append(time.monotonic() - t)
+            pol.reset(EP)
+        assert 1.9 < waits[0] < 4 and waits[1] < 1.5, waits
+        with pytest.raises(RunStopped, match="has not answered 3 times in a row"):
+            pol.act(env_obs())
+    finally:
+        done.set()
+        srv.stop()
+
+
+def test_a_reply_resets_the_count_of_silent_exchanges():
+    """Requests 1, 2, 4, 5 go unanswered (the connection is dropped after a second), 3 and 6
+    are answered: never three silent in a row, so the run goes on."""
+    import time
+
+    n = [0]
+
+    def handler(conn):
+        conn.send(codec.encode({"name": "fake"}))
+        while True:
+            conn.recv()
+            n[0] += 1
+            if n[0] % 3:
+                time.sleep(1.0)
+                return
+            conn.send(codec.encode({"actions": np.zeros((5, 7))}))
+
+    srv = FakeServer(handler)
+    try:
+        pol = remote(srv.url, timeout=0.3, connect_wait=0)
+        for _ in range(2):
+            for _ in range(2):
+                with pytest.raises(EpisodeError, match="sent no reply"):
+                    pol.act(env_obs())
+                pol.reset(EP)
+            assert pol.act(env_obs()).shape == (5, 7)
+        assert n[0] == 6
     finally:
         srv.stop()
 
@@ -399,3 +464,18 @@ def test_metadata_frames_in_another_key_order_are_the_same_server():
     assert _frame_bytes({"a": 1, "b": {"x": np.zeros(2), "y": [1, {"q": 1, "p": 2}]}}) == \
         _frame_bytes({"b": {"y": [1, {"p": 2, "q": 1}], "x": np.zeros(2)}, "a": 1})
     assert _frame_bytes({"a": 1}) != _frame_bytes({"a": 2})
+
+
+def test_a_server_that_never_completes_the_handshake_is_one_timeout_not_five():
+    """A port that accepts TCP and never answers the websocket handshake (a server whose event
+    loop is blocked): one open timeout, then a clear error, not retries * timeout."""
+    import socket
+    import time
+
+    with socket.socket() as lsock:
+        lsock.bind(("127.0.0.1", 0))
+        lsock.listen(8)
+        t = time.monotonic()
+        with pytest.raises(BenchError, match="did not complete a connection in 0.5 s"):
+            remote(f"ws://127.0.0.1:{lsock.getsockname()[1]}", timeout=0.5, retries=4)
+        assert time.monotonic() - t < 2

@@ -270,6 +270,22 @@ def test_policies_get_writable_images_and_chunks_are_checked():
         client.infer(libero_obs(32))
 
 
+def test_a_relayed_remotes_run_stop_reaches_the_client_as_an_error_frame():
+    """A served `remote` whose own server was swapped raises RunStopped (a BaseException):
+    its client gets the reason as openpi's error frame, not a bare close."""
+    from bench.errors import RunStopped
+
+    class Relay(Policy):
+        name = "relay"
+
+        def act(self, obs):
+            raise RunStopped("the server at ws://x changed")
+
+    client = wcp.WebsocketClientPolicy("127.0.0.1", _serve_in_thread(Relay()))
+    with pytest.raises(RuntimeError, match="RunStopped: the server at ws://x changed"):
+        client.infer(libero_obs(32))
+
+
 def test_a_served_wam_samples_with_its_protocols_seed(tmp_path):
     """The wire carries no episode: bench serve resets the policy once, with the protocol's
     seed (fastwam: 42), which a WAM's fixed_per_call noise then uses for every call."""
