@@ -84,7 +84,7 @@ def test_kill_9_then_resume_completes_exactly_the_missing(tmp_path):
     out = tmp_path / "run"
     args = ["run", "--policy", "random", "--suite", "libero_spatial", "--tasks", "0",
             "--episodes-per-task", "5", "--out", str(out), "--image-size", "64", "--max-steps",
-            "30", "--wait-steps", "2", "--quiet"] + (["--shard", shard] if shard else [])
+            "30", "--wait-steps", "2", "--quiet"]
     proc = subprocess.Popen(bench_cmd(*args), cwd=ROOT, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, start_new_session=True)
     wait_for_rows(out, 2)
@@ -153,7 +153,7 @@ def test_killing_the_parent_alone_takes_its_workers_with_it(tmp_path):
     args = ["run", "--policy", "tests.faulty:HangOncePolicy", "--policy-arg",
             f"marker_dir={tmp_path}", "--suite", "libero_spatial", "--tasks", "0",
             "--episodes-per-task", "2", "--out", str(out), "--image-size", "64", "--max-steps",
-            "30", "--wait-steps", "2", "--quiet"] + (["--shard", shard] if shard else [])
+            "30", "--wait-steps", "2", "--quiet"]
     proc = subprocess.Popen(bench_cmd(*args), cwd=ROOT, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     deadline = time.time() + 240
