@@ -345,7 +345,7 @@ class Table:
         # the episodes a seed's rate is over: its ok rows only, so a seed whose rows are all
         # (or partly) errors reads as covering other episodes (all errors: none), not as a
         # like-for-like seed
-        self.cover[pol][column][seed].update(())
+        self.cover[pol][column].setdefault(seed, set())
         if row["status"] != "ok":
             self.errors[pol][column] += 1
             self.err_seed[pol][column][seed] += 1
@@ -459,9 +459,9 @@ def pending(runs: list[Run]) -> list[tuple[str, str, list[str]]]:
     out = []
     labelled = [(o, _flat(o.identity())) for o in runs if o.rows and o.manifest is not None]
     for run in runs:
-        if run.rows or run.manifest is None:
-            continue
         cfg = run.config
+        if run.rows or run.manifest is None or cfg.get("perturb"):
+            continue
         # the identity the labels are made of, protocol defaults filled in; what a run records
         # only once a worker is up (its GL, the policy's files) it may lack, nothing else
         mine = _flat(run.identity())
@@ -469,8 +469,6 @@ def pending(runs: list[Run]) -> list[tuple[str, str, list[str]]]:
                   if all(f in fl and fl[f] == v for f, v in mine.items())
                   and all(_late(f) for f in set(fl) - set(mine))}
         suite = cfg.get("suite")
-        if cfg.get("perturb"):
-            continue
         if suite in LIBERO_FULL:
             where = ("LIBERO", [suite])
         elif suite == "libero_plus":
