@@ -48,7 +48,7 @@ def data_root() -> Path:
 
 @lru_cache(maxsize=1)
 def task_map() -> dict[str, list[str]]:
-    src = (data_root() / "benchmark" / "libero_suite_task_map.py").read_text()
+    src = (data_root() / "benchmark" / "libero_suite_task_map.py").read_text(encoding="utf-8")
     for node in ast.parse(src).body:
         if isinstance(node, ast.Assign) and getattr(node.targets[0], "id", "") == "libero_task_map":
             return ast.literal_eval(node.value)
@@ -90,7 +90,7 @@ def official_prompt(name: str) -> str:
 
 def bddl_language(path: Path) -> str:
     """The `(:language ...)` text as bddl's tokenizer yields it (lowercased, single spaces)."""
-    text = path.read_text().lower()
+    text = path.read_text(encoding="utf-8").lower()
     m = re.search(r"\(:language\s+([^()]*)\)", text)
     if not m:
         raise BenchError(f"{path} has no (:language ...) entry")
@@ -129,7 +129,7 @@ def _classification(path) -> dict[tuple[str, str], int | None]:
     import json
 
     try:
-        data = json.loads(Path(path).read_text())
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
         return {(s, e["name"]): e.get("difficulty_level") for s, es in data.items() for e in es}
     except (OSError, ValueError, TypeError, KeyError, AttributeError) as e:
         raise BenchError(f"--classification {path}: not upstream's task_classification.json "
@@ -221,7 +221,7 @@ def stratified_sample(vs: list[dict], n: int, seed: int = 0) -> list[dict]:
 def added_count(v: dict) -> int:
     """How many objects an official ``_add_N`` variant adds (0 if its BDDL is unreadable)."""
     try:
-        text = (data_root() / "bddl_files" / v["task_suite"] / f"{v['name']}.bddl").read_text()
+        text = (data_root() / "bddl_files" / v["task_suite"] / f"{v['name']}.bddl").read_text(encoding="utf-8")
     except OSError:
         return 0
     return len(re.findall(r"\(On\s+\S+\s+\S*add_object_region", text))

@@ -142,7 +142,7 @@ def problem_defs() -> dict[str, ProblemDef]:
                                  for p in paths]).encode()).hexdigest()[:16]
     memo = cache_root() / f"wheel_problems_{stamp}.json"
     try:
-        return {k: ProblemDef(**v) for k, v in json.loads(memo.read_text()).items()}
+        return {k: ProblemDef(**v) for k, v in json.loads(memo.read_text(encoding="utf-8")).items()}
     except (OSError, ValueError, TypeError):
         pass
     out = _parse_problems(paths)
@@ -157,7 +157,7 @@ def problem_defs() -> dict[str, ProblemDef]:
 def _parse_problems(paths) -> dict[str, ProblemDef]:
     out: dict[str, ProblemDef] = {}
     for path in paths:
-        tree = ast.parse(path.read_text())
+        tree = ast.parse(path.read_text(encoding="utf-8"))
         for node in tree.body:
             if not isinstance(node, ast.ClassDef):
                 continue
@@ -228,7 +228,7 @@ def _object_key(class_name: str) -> str:
 def object_defs() -> dict[str, ObjectDef]:
     """Upstream's new object classes (envs/objects/custom_objects.py), by OBJECTS_DICT key."""
     path = _wheel() / "envs" / "objects" / "custom_objects.py"
-    tree = ast.parse(path.read_text())
+    tree = ast.parse(path.read_text(encoding="utf-8"))
     out: dict[str, ObjectDef] = {}
     for node in tree.body:
         if isinstance(node, (ast.ClassDef, ast.FunctionDef)) and node.name in _UPSTREAM_IMPL:
@@ -277,7 +277,7 @@ def _check_upstream_impl() -> None:
 
 def _style_maps(path: Path) -> dict[str, dict]:
     out = {}
-    for node in ast.parse(path.read_text()).body:
+    for node in ast.parse(path.read_text(encoding="utf-8")).body:
         if isinstance(node, ast.Assign) and getattr(node.targets[0], "id", "") in (
                 "FLOOR_STYLE", "WALL_STYLE"):
             out["floor" if node.targets[0].id == "FLOOR_STYLE" else "wall"] = \
@@ -289,7 +289,7 @@ def _style_maps(path: Path) -> dict[str, dict]:
 def region_samplers() -> dict[str, dict]:
     """Upstream's REGION_SAMPLERS (envs/regions/__init__.py): problem name -> {region: class}.
     LIBERO looks the region sampler up by the BDDL's problem name, so each class needs one."""
-    tree = ast.parse((_wheel() / "envs" / "regions" / "__init__.py").read_text())
+    tree = ast.parse((_wheel() / "envs" / "regions" / "__init__.py").read_text(encoding="utf-8"))
     for node in tree.body:
         if isinstance(node, ast.Assign) and getattr(node.targets[0], "id", "") == "REGION_SAMPLERS":
             return {ast.literal_eval(k): {ast.literal_eval(a): ast.unparse(b)
@@ -314,7 +314,7 @@ def provider_styles() -> dict[str, dict]:
 
 
 def bddl_problem_name(path: Path) -> str:
-    m = re.search(r"\(\s*problem\s+([^\s()]+)\s*\)", path.read_text()[:4096])
+    m = re.search(r"\(\s*problem\s+([^\s()]+)\s*\)", path.read_text(encoding="utf-8")[:4096])
     if not m:
         raise BenchError(f"{path}: no (problem NAME) entry")
     return m.group(1)
@@ -403,7 +403,7 @@ def prepare(assets_dir: str, suite: str, name: str) -> str:
     if not assets.is_dir():
         raise BenchError(f"--liberoplus-assets {assets_dir}: not a directory; {WHAT_DIR_IS}")
     src = _wheel() / "bddl_files" / suite / f"{name}.bddl"
-    text = src.read_text()
+    text = src.read_text(encoding="utf-8")
     problem = bddl_problem_name(src)
     d, base, xml_rel, props = resolve_problem(problem)
     scene_xml = _resolved_xml(assets, assets / xml_rel, f"scene of {d.name}", props)
@@ -483,7 +483,7 @@ def ensure_registered(bddl_file: str) -> None:
     side = Path(bddl_file).with_name(SIDECAR)
     if not side.is_file() or str(side) in _REGISTERED:
         return
-    desc = json.loads(side.read_text())
+    desc = json.loads(side.read_text(encoding="utf-8"))
     if desc.get("bddl") != Path(bddl_file).name:
         return
     from libero.libero.envs import TASK_MAPPING, regions

@@ -119,7 +119,7 @@ def _note(msg: str) -> None:
 def _read_json(path: Path) -> dict:
     """A small JSON sidecar, or {} when it is absent or unreadable (it only refines labels)."""
     try:
-        d = json.loads(path.read_text())
+        d = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return {}
     return d if isinstance(d, dict) else {}
@@ -130,7 +130,7 @@ def _read_manifest(path: Path) -> dict | None:
     if not mpath.is_file():
         return None
     try:
-        m = json.loads(mpath.read_text())
+        m = json.loads(mpath.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError):
         raise BenchError(f"{mpath} is corrupt (not JSON); restore it or report the episodes.csv "
                          "file alone") from None

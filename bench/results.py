@@ -21,6 +21,7 @@ import io
 import json
 import os
 import platform
+import re
 import sys
 import time
 from importlib import metadata
@@ -67,14 +68,14 @@ def atomic_write(path: Path, text: str, durable: bool = False) -> None:
     if durable:
         durable_write(tmp, text)
     else:
-        tmp.write_text(text)
+        tmp.write_text(text, encoding="utf-8")
     os.replace(tmp, path)
     if durable:
         fsync_dir(path.parent)
 
 
 def durable_write(path: Path, text: str) -> None:
-    with open(path, "w") as f:
+    with open(path, "w", encoding="utf-8") as f:
         f.write(text)
         f.flush()
         os.fsync(f.fileno())
@@ -101,7 +102,9 @@ def _cell(v):
         return repr(round(v, 6))
     if isinstance(v, str) and ("\n" in v or "\r" in v):
         # one row is one line, so a torn write is always a line without its newline
-        return " ".join(v.splitlines())
+        # (only at these three: str.splitlines also splits on \x0c, \x85, \u2028 and others)
+        parts = re.split(r"\r\n|\r|\n", v)
+        return " ".join(parts[:-1] if parts[-1] == "" else parts)
     return v
 
 
@@ -324,10 +327,12 @@ class RunDir:
                     raise BenchError(f"{p} has other columns than this version writes (another "
                                      "version of the harness wrote it); resume with that "
                                      "version, or pass a new --out")
-        self._csv = open(self.csv_path, "a", newline="")
+        self._csv = open(self.csv_path, "a", newline="", encoding="utf-8",
+                         errors="backslashreplace")
         if self._csv.tell() == 0:
             self._write(self._csv, header + "\n")
-        self._att = open(self.errors_path, "a", newline="")
+        self._att = open(self.errors_path, "a", newline="", encoding="utf-8",
+                         errors="backslashreplace")
         if self._att.tell() == 0:
             self._write(self._att, header + "\n")
         return latest_by_key(rows)
@@ -359,7 +364,7 @@ class RunDir:
         mpath = self.path / MANIFEST
         if mpath.is_file():
             try:
-                old = json.loads(mpath.read_text())
+                old = json.loads(mpath.read_text(encoding="utf-8"))
             except (json.JSONDecodeError, UnicodeDecodeError):
                 raise BenchError(f"{mpath} is corrupt (not JSON); move the run dir aside or "
                                  "choose another --out") from None
@@ -445,7 +450,7 @@ class RunDir:
         # two shards starting at once on clusters with different GL drivers must not both
         # record theirs
         with self._manifest_lock():
-            manifest = json.loads(mpath.read_text())
+            manifest = json.loads(mpath.read_text(encoding="utf-8"))
             fp = manifest.setdefault("fingerprint", {})
             if key in fp and fp[key] != value and not (first and not self._has_rows()
                                                         and self._alone()):
@@ -486,7 +491,7 @@ class RunDir:
             tmp.unlink(missing_ok=True)
         with self._manifest_lock():  # a sibling taking over a no-rows dir is seen whole
             try:
-                old = json.loads(path.read_text())
+                old = json.loads(path.read_text(encoding="utf-8"))
             except (json.JSONDecodeError, UnicodeDecodeError):
                 old = None
             if old is not None and canonical_json(old) == canonical_json(identity):
@@ -593,7 +598,7 @@ class RunDir:
         mpath = self.path / MANIFEST
         try:
             with self._manifest_lock():
-                manifest = json.loads(mpath.read_text())
+                manifest = json.loads(mpath.read_text(encoding="utf-8"))
                 manifest.setdefault("resumes", []).append(resume)
                 atomic_write(mpath, json.dumps(manifest, indent=2, sort_keys=True, default=str),
                              durable=True)

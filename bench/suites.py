@@ -118,7 +118,7 @@ def configure_libero() -> Path:
             "assets": assets,
         }
         tmp = cfg.with_suffix(".tmp")
-        tmp.write_text("".join(f"{k}: {v}\n" for k, v in lines.items()))
+        tmp.write_text("".join(f"{k}: {v}\n" for k, v in lines.items()), encoding="utf-8")
         os.replace(tmp, cfg)
     return cfg
 

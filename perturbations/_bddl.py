@@ -105,11 +105,11 @@ def write_cached(text: str, stem: str) -> str:
     d.mkdir(parents=True, exist_ok=True)
     h = hashlib.sha256(text.encode()).hexdigest()[:16]
     path = d / f"{stem[:80]}.{h}.bddl"
-    if path.is_file() and path.read_text() == text:
+    if path.is_file() and path.read_text(encoding="utf-8") == text:
         return str(path)
     fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-", suffix=".bddl")
     try:
-        with os.fdopen(fd, "w") as f:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
             f.write(text)
         os.replace(tmp, path)
     except BaseException:

@@ -59,7 +59,7 @@ STEPS = {"azimuth": 8.0, "elevation": 3.0, "distance_scale": 0.05, "pan": 1.0, "
 def scene_type(bddl_file: str) -> str:
     """The LIBERO problem class of a BDDL file, as a key of NOMINAL."""
     try:
-        text = open(bddl_file).read()
+        text = Path(bddl_file).read_text(encoding="utf-8")
     except OSError:
         return "tabletop"
     m = re.search(r"\(problem\s+(\S+?)\)", text, re.IGNORECASE)
@@ -68,7 +68,7 @@ def scene_type(bddl_file: str) -> str:
         from bench.liberoplus_assets import SIDECAR
 
         try:  # its own class name says nothing: the sidecar names the LIBERO base class
-            desc = json.loads((Path(bddl_file).parent / SIDECAR).read_text())
+            desc = json.loads((Path(bddl_file).parent / SIDECAR).read_text(encoding="utf-8"))
             name = str(desc.get("base") or desc.get("upstream_class") or "").lower()
         except (OSError, ValueError):
             pass

@@ -146,7 +146,7 @@ class LayoutPerturbation(Perturbation):
         """The distractors (name, category) for a base scene: pure, sorted by category."""
         from perturbations._bddl import scene_objects
 
-        info = scene_objects(Path(base_bddl).read_text())
+        info = scene_objects(Path(base_bddl).read_text(encoding="utf-8"))
         present = {c for _, c in info["objects"]}
         taken = {n for n, _ in info["objects"] + info["fixtures"]}
         order = np.random.default_rng([realised["seed"], 1]).permutation(len(POOL))
@@ -172,7 +172,7 @@ class LayoutPerturbation(Perturbation):
         realised["added"] = added
         x, y0, dy = PARK
         objects = [(a["name"], a["category"]) for a in added]
-        text = with_objects(Path(base_bddl).read_text(), objects,
+        text = with_objects(Path(base_bddl).read_text(encoding="utf-8"), objects,
                             [(x, y0 + dy * i) for i in range(len(added))])
         return write_cached(text, Path(base_bddl).stem[:60] + "_distractors")
 

@@ -149,7 +149,7 @@ def _minmax(section: Any, width: int, path: str, fmt: str) -> MinMax:
 def load_stats(path: str) -> tuple[MinMax, MinMax, str]:
     """(state normaliser, action normaliser, format) from a Fast-WAM or a DreamWAM stats file."""
     try:
-        data = json.loads(Path(path).read_text())
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise BenchError(f"Stats file not found: {path} (pass --stats PATH)") from None
     except (OSError, ValueError) as e:

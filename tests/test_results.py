@@ -209,6 +209,45 @@ def test_a_line_break_in_a_cell_stays_on_one_line(tmp_path):
     assert read_rows(tmp_path / "r" / "episodes.csv")[0]["status"] == "error"
 
 
+def test_other_separators_in_a_cell_are_kept(tmp_path):
+    """Only CR and LF are folded: the other characters str.splitlines splits on stay as written."""
+    rd = RunDir(tmp_path / "r")
+    rd.open({"a": 1}, {})
+    rd.append({**make_row(0), "instruction": "pick\u2028the\x85bowl\x0cnow\nplease"})
+    rd.close()
+    assert read_rows(tmp_path / "r" / "episodes.csv")[0]["instruction"] == \
+        "pick\u2028the\x85bowl\x0cnow please"
+
+
+def test_rows_are_utf8_whatever_the_locale(tmp_path):
+    """A run under an ASCII locale (no UTF-8 mode) writes and reads back non-ASCII cells: the
+    files are UTF-8 by contract, not in the locale's encoding. A lone surrogate (which UTF-8
+    cannot hold) is written as its escape, not a crash."""
+    import os
+    import subprocess
+    import sys
+    script = tmp_path / "write.py"
+    script.write_text(
+        "import locale, sys\n"
+        "from bench.results import RunDir\n"
+        "rd = RunDir(sys.argv[1])\n"
+        "rd.open({'a': 1}, {})\n"
+        "rd.append({'episode_key': 'k', 'policy': 'p', 'suite': 'libero_goal', 'status': 'ok',\n"
+        "           'success': 1, 'seed': 7, 'instruction': 'put the cr\\u00e8me br\\u00fbl\\u00e9e'\n"
+        "           ' \\u2192 plate', 'error': 'bad \\ud800 surrogate'})\n"
+        "rd.close()\n"
+        "print(locale.getpreferredencoding(False))\n", encoding="ascii")
+    env = {**os.environ, "LC_ALL": "C", "LANG": "C", "PYTHONUTF8": "0", "PYTHONCOERCECLOCALE": "0",
+           "PYTHONPATH": os.pathsep.join(sys.path)}
+    p = subprocess.run([sys.executable, str(script), str(tmp_path / "r")], capture_output=True,
+                       text=True, env=env, cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.strip().lower() in ("ansi_x3.4-1968", "ascii", "us-ascii")  # it was tested
+    row = read_rows(tmp_path / "r" / "episodes.csv")[0]
+    assert row["instruction"] == "put the cr\u00e8me br\u00fbl\u00e9e \u2192 plate"
+    assert row["error"] == "bad \\ud800 surrogate"
+
+
 def test_shards_of_another_split_are_refused(tmp_path):
     a = RunDir(tmp_path / "r", shard="shard0of2")
     a.open({"a": 1}, {})
