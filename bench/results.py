@@ -181,7 +181,7 @@ def read_rows(path: Path, log=None) -> list[dict]:
 def _bad_field(r: dict) -> str:
     if r["status"] not in ("ok", "error"):
         return f"status {r['status']!r} (not ok or error)"
-    if not r["seed"].lstrip("-").isdigit():
+    if not r["seed"].lstrip("-").isascii() or not r["seed"].lstrip("-").isdigit():
         return f"seed {r['seed']!r} (not an integer)"
     if r["status"] == "ok" and r["success"] not in ("0", "1"):
         return f"success {r['success']!r} on an ok row (not 0 or 1)"
@@ -266,10 +266,14 @@ class RunDir:
         self._resume: dict | None = None  # this start resumes a run: its record, not yet written
         self.rows_written = 0  # episode rows this start appended
 
-    def open(self, config: dict, manifest_extra: dict) -> dict[str, dict]:
-        """Lock, check or write the manifest, repair a torn line; return existing rows by key."""
+    def open(self, config: dict, manifest_extra: dict, check=None) -> dict[str, dict]:
+        """Lock, check or write the manifest, repair a torn line; return existing rows by key.
+        ``check(rows_by_key)`` may refuse the rows (by raising) before anything in the dir is
+        repaired or opened for writing: a refused start changes nothing."""
         if self.path.exists() and not self.path.is_dir():
             raise BenchError(f"--out {self.path} exists and is not a directory; choose another path")
+        if self.path.is_dir() and not (self.path / MANIFEST).exists():
+            self._refuse_foreign()  # before the locks: a dir that is someone's is never written
         try:
             self.created = not self.path.exists()
             self.path.mkdir(parents=True, exist_ok=True)
@@ -277,12 +281,12 @@ class RunDir:
             raise BenchError(f"--out {self.path} cannot be created ({e.strerror}); choose another "
                              "path") from None
         try:
-            return self._open(config, manifest_extra)
+            return self._open(config, manifest_extra, check)
         except OSError as e:  # a dir this user cannot write, a full disk
             self.close()
             raise self._unwritable(e) from None
 
-    def _open(self, config: dict, manifest_extra: dict) -> dict[str, dict]:
+    def _open(self, config: dict, manifest_extra: dict, check) -> dict[str, dict]:
         self._lock()
         if self.shard:
             n = self.shard.split("of")[1]
@@ -298,24 +302,17 @@ class RunDir:
                 raise BenchError(f"{self.path} holds shards of another split ({', '.join(other)}); "
                                  f"--shard I/N must use the same N for every shard of a run")
         try:
-            return self._open_locked(config, manifest_extra)
+            return self._open_locked(config, manifest_extra, check)
         except BaseException:
             self.close()
             raise
 
-    def _open_locked(self, config: dict, manifest_extra: dict) -> dict[str, dict]:
+    def _open_locked(self, config: dict, manifest_extra: dict, check) -> dict[str, dict]:
         # two shards starting at once on a fresh dir with different options must not both
         # write their manifest
         with self._manifest_lock():
             self._check_manifest(config, manifest_extra)
-        # a whole run holds the dir alone, so it also repairs the files of shards that died
-        # mid-write (their torn episode is in its plan and runs again); a shard repairs its own
-        mine = [self.csv_path, self.errors_path] if self.shard else sorted(
-            {self.csv_path, self.errors_path, *self.path.glob("episodes.shard*of*.csv"),
-             *self.path.glob("attempts.shard*of*.csv")})
-        for p in mine:
-            repair_torn(p, log=lambda m: print(m, file=sys.stderr))
-        rows = []
+        rows = []  # a torn last line is not read, and only moved aside once nothing refuses
         for p in sorted(self.path.glob("episodes*.csv")):
             rows.extend(read_rows(p))
         header = ",".join(COLUMNS)
@@ -327,6 +324,16 @@ class RunDir:
                     raise BenchError(f"{p} has other columns than this version writes (another "
                                      "version of the harness wrote it); resume with that "
                                      "version, or pass a new --out")
+        done = latest_by_key(rows)
+        if check:
+            check(done)
+        # a whole run holds the dir alone, so it also repairs the files of shards that died
+        # mid-write (their torn episode is in its plan and runs again); a shard repairs its own
+        mine = [self.csv_path, self.errors_path] if self.shard else sorted(
+            {self.csv_path, self.errors_path, *self.path.glob("episodes.shard*of*.csv"),
+             *self.path.glob("attempts.shard*of*.csv")})
+        for p in mine:
+            repair_torn(p, log=lambda m: print(m, file=sys.stderr))
         self._csv = open(self.csv_path, "a", newline="", encoding="utf-8",
                          errors="backslashreplace")
         if self._csv.tell() == 0:
@@ -335,7 +342,7 @@ class RunDir:
                          errors="backslashreplace")
         if self._att.tell() == 0:
             self._write(self._att, header + "\n")
-        return latest_by_key(rows)
+        return done
 
     @contextlib.contextmanager
     def _manifest_lock(self):
@@ -405,22 +412,26 @@ class RunDir:
                 self._resume = {"at": _now(), "shard": self.shard or None,
                                 **{k: manifest_extra[k] for k in ("command", "versions")
                                    if k in manifest_extra}}
-        elif any(self.path.glob("episodes*.csv")):
+        else:
+            self._refuse_foreign()
+            self._write_manifest(config, manifest_extra)
+
+    def _refuse_foreign(self) -> None:
+        """A dir with no manifest is this harness's only if it holds nothing but what a start
+        leaves before its manifest (locks, a temp file of a start killed mid-write); anything
+        else is someone's, never written into."""
+        if any(self.path.glob("episodes*.csv")):
             raise BenchError(f"{self.path} has episode rows but no manifest.json; it is not a run "
                              "dir of this harness: choose another --out")
-        else:
-            # a dir with no manifest is this harness's only if it holds nothing but what a start
-            # leaves before its manifest (locks); anything else is someone's, never written into
-            ours = (".lock", ".manifest.lock", f".{POLICY}.tmp")
-            foreign = sorted(p.name for p in self.path.iterdir()
-                             if not p.name.startswith(ours)
-                             and not (p.name.startswith("attempts") and p.suffix == ".csv"))
-            if foreign:
-                more = ", ..." if len(foreign) > 3 else ""
-                raise BenchError(f"--out {self.path} already holds files that are not a run "
-                                 f"dir's ({', '.join(foreign[:3])}{more}); choose a new or empty "
-                                 "dir")
-            self._write_manifest(config, manifest_extra)
+        ours = (".lock", ".manifest.lock", f".{POLICY}.tmp", f".{MANIFEST}.tmp")
+        foreign = sorted(p.name for p in self.path.iterdir()
+                         if not p.name.startswith(ours)
+                         and not (p.name.startswith("attempts") and p.suffix == ".csv"))
+        if foreign:
+            more = ", ..." if len(foreign) > 3 else ""
+            raise BenchError(f"--out {self.path} already holds files that are not a run "
+                             f"dir's ({', '.join(foreign[:3])}{more}); choose a new or empty "
+                             "dir")
 
     def _write_manifest(self, config: dict, manifest_extra: dict) -> None:
         manifest = {"config": config, "created": _now(), **manifest_extra}

@@ -137,8 +137,8 @@ def run(cfg: RunConfig, opts: ExecOptions) -> Summary:
     # (RunDir.check_fingerprint_key) and every later one must match it. Reading it here would
     # cost every `bench run` a robosuite import and a GL context (~1.5 s).
     manifest["fingerprint"] = {**fingerprint(gl=False), **input_fingerprint(cfg)}
-    done = rd.open(cfg.as_dict(), manifest)
-    try:
+
+    def same_plan(done: dict) -> None:
         stray = set(done) - set(keys)
         if stray:  # the same options plan other episodes now: never mix the two plans' rows
             raise BenchError(
@@ -148,6 +148,9 @@ def run(cfg: RunConfig, opts: ExecOptions) -> Summary:
                 "new --out" if stray != set(done) else
                 f"none of the {len(done)} episodes in {opts.out} belong to this plan (written by "
                 "another version of the harness?); pass a new --out")
+
+    done = rd.open(cfg.as_dict(), manifest, check=same_plan)
+    try:
         mine = specs[opts.shard[0]::opts.shard[1]] if opts.shard else specs
         todo = [s for s in mine if s.episode_key not in done
                 or (opts.retry_errors and done[s.episode_key]["status"] != "ok")]

@@ -74,6 +74,54 @@ def test_torn_last_line_is_quarantined(tmp_path, capsys):
     assert p.read_bytes().endswith(b"\n")
 
 
+def test_a_start_refused_by_its_rows_leaves_the_torn_line_where_it_is(tmp_path):
+    """The rows are refused (here: not this plan's) before anything is repaired: the file, its
+    torn tail and the dir's listing are as they were."""
+    rd = RunDir(tmp_path / "r")
+    rd.open({"a": 1}, {})
+    rd.append(make_row(0))
+    rd.append(make_row(1))
+    rd.close()
+    p = tmp_path / "r" / "episodes.csv"
+    p.write_bytes(p.read_bytes()[:-7])
+    before, names = p.read_bytes(), sorted(x.name for x in (tmp_path / "r").iterdir())
+
+    def refuse(done):
+        assert set(done) == {"key0"}
+        raise BenchError("not this plan")
+    with pytest.raises(BenchError, match="not this plan"):
+        RunDir(tmp_path / "r").open({"a": 1}, {}, check=refuse)
+    assert p.read_bytes() == before
+    assert sorted(x.name for x in (tmp_path / "r").iterdir()) == names
+
+
+def test_someones_dir_gets_no_lock_and_a_killed_first_write_does_not_block(tmp_path):
+    d = tmp_path / "notes"
+    d.mkdir()
+    (d / "notes.txt").write_text("hi")
+    with pytest.raises(BenchError, match="not a run dir's"):
+        RunDir(d).open({"a": 1}, {})
+    assert [x.name for x in d.iterdir()] == ["notes.txt"]
+    # a start killed while writing its first manifest leaves its temp file (and locks): ours
+    e = tmp_path / "killed"
+    e.mkdir()
+    (e / ".manifest.json.tmp4242").write_text('{"con')
+    (e / ".lock").write_text("4242")
+    rd = RunDir(e)
+    assert rd.open({"a": 1}, {}) == {}
+    rd.close()
+    assert (e / "manifest.json").is_file()
+
+
+def test_a_seed_of_unicode_digits_is_a_corrupt_row(tmp_path):
+    rd = RunDir(tmp_path / "r")
+    rd.open({"a": 1}, {})
+    rd.append({**make_row(0), "seed": "\u00b2"})
+    rd.close()
+    with pytest.raises(BenchError, match="seed '\u00b2' \\(not an integer\\)"):
+        read_rows(tmp_path / "r" / "episodes.csv")
+
+
 def test_different_config_is_refused_and_nothing_changes(tmp_path):
     rd = RunDir(tmp_path / "r")
     rd.open({"policy": "random", "seeds": [42]}, {})
