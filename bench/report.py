@@ -134,12 +134,28 @@ def _read_manifest(path: Path) -> dict | None:
     except (json.JSONDecodeError, UnicodeDecodeError):
         raise BenchError(f"{mpath} is corrupt (not JSON); restore it or report the episodes.csv "
                          "file alone") from None
+    except OSError as e:
+        raise BenchError(f"{mpath} cannot be read ({e.strerror}); give this user read access or "
+                         "leave the run dir out") from None
     cfg = m.get("config") if isinstance(m, dict) else None
-    if not isinstance(cfg, dict) or not isinstance(cfg.get("seeds", []), list) \
-            or not isinstance(m.get("fingerprint", {}), dict):
+    if not isinstance(cfg, dict) or not isinstance(m.get("fingerprint", {}), dict) \
+            or not _config_shape_ok(cfg):
         raise BenchError(f"{mpath} is not a manifest written by `bench run` (edited by hand?); "
                          "restore it or report the episodes.csv file alone")
     return m
+
+
+def _config_shape_ok(cfg: dict) -> bool:
+    """The config fields the report reads have the types `bench run` writes."""
+    def kind(k, *types):
+        return cfg.get(k) is None or isinstance(cfg.get(k), types)
+    perturb = cfg.get("perturb") or []
+    return (kind("seeds", list) and all(type(s) is int for s in cfg.get("seeds") or [])
+            and all(kind(k, str) for k in ("protocol", "suite", "policy"))
+            and all(kind(k, int) for k in ("max_steps", "wait_steps", "replan_steps"))
+            and kind("extra", dict) and isinstance(perturb, list)
+            and all(isinstance(p, list) and len(p) == 2 and isinstance(p[0], str)
+                    and isinstance(p[1], dict) for p in perturb))
 
 
 def _short(v, whole: bool = False, field: str = "") -> str:
@@ -228,15 +244,27 @@ def label_of(row: dict) -> str:
 
 def load_runs(paths) -> list[Run]:
     files = []
+
+    def unreadable(e: OSError):
+        raise BenchError(f"{e.filename} cannot be read ({e.strerror}); give this user read access "
+                         "or leave it out of the report")
     for p in map(Path, paths):
+        try:
+            p.stat()
+        except PermissionError as e:
+            unreadable(e)
+        except OSError:
+            pass
         if p.is_file():
             if not (p.name.startswith("episodes") and p.suffix == ".csv"):
                 raise BenchError(f"{p} is not an episodes file (episodes*.csv: attempts.csv holds "
                                  "retried attempts, not results); pass its run dir or the "
                                  "episodes.csv beside it")
             files.append(p)
-        elif p.is_dir():
-            files.extend(sorted(p.rglob("episodes*.csv")))
+        elif p.is_dir():  # os.walk, not rglob: a folder it cannot read is an error, not skipped
+            files.extend(sorted(Path(d) / f for d, _, names in os.walk(p, onerror=unreadable)
+                                for f in names if f.startswith("episodes") and
+                                f.endswith(".csv")))
         else:
             raise BenchError(f"{p} does not exist; pass a run dir or a folder of run dirs")
     if not files:
