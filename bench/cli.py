@@ -55,6 +55,10 @@ def parse_perturb(text: str) -> tuple[str, dict]:
     return name.strip(), params
 
 
+#: the most integers one list option may name (a sweep's tasks, seeds or levels are far fewer)
+MAX_LIST = 100_000
+
+
 def int_list(text: str, what: str) -> tuple[int, ...]:
     try:
         out = []
@@ -63,15 +67,53 @@ def int_list(text: str, what: str) -> tuple[int, ...]:
                 a, b = (int(x) for x in part.split("-", 1))
                 if a > b:
                     raise BenchError(f"{what}: the range {part.strip()!r} is empty; write it low-high")
+                if b - a + 1 + len(out) > MAX_LIST:
+                    raise BenchError(f"{what} names more than {MAX_LIST:,} values ({part.strip()!r});"
+                                     " give the ones you mean")
                 out.extend(range(a, b + 1))
             else:
                 out.append(int(part))
     except ValueError:
         raise BenchError(f"{what} must be comma-separated integers (or ranges a-b), got {text!r}") from None
-    dup = sorted({x for x in out if out.count(x) > 1})
+    import collections
+    dup = sorted(x for x, n in collections.Counter(out).items() if n > 1)
     if dup:
         raise BenchError(f"{what} lists {', '.join(map(str, dup))} more than once: {text!r}")
     return tuple(out)
+
+
+def policy_config(pcls, name: str, policy_args: list[str], flags: dict) -> dict:
+    """The policy's keyword arguments from --policy-arg K=V (each key once) and the flags that
+    name one (--checkpoint, ...); a key its constructor does not take is refused here, before a
+    run dir is opened or a worker started, with the keys it does take."""
+    import inspect
+
+    conf, where = {}, {}
+    for kv in policy_args:
+        for k, v in parse_kv(kv, "--policy-arg").items():
+            if k in conf:
+                raise BenchError(f"--policy-arg {k} is given twice ({where[k]} and {kv!r}); "
+                                 "give it once")
+            conf[k], where[k] = v, repr(kv)
+    for flag, v in flags.items():
+        if v is None or v == "":
+            continue
+        if flag in conf:
+            raise BenchError(f"--{flag} and --policy-arg {flag}= both set {flag}; give one")
+        conf[flag], where[flag] = v, f"--{flag}"
+    try:
+        params = inspect.signature(pcls).parameters
+    except (TypeError, ValueError):  # no signature to read: the constructor has the last word
+        return conf
+    if any(p.kind is p.VAR_KEYWORD for p in params.values()):
+        return conf
+    takes = [k for k, p in params.items() if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
+    bad = [k for k in conf if k not in takes]
+    if bad:
+        what = where[bad[0]] if where[bad[0]].startswith("--") else f"--policy-arg {bad[0]}"
+        raise BenchError(f"{what}: policy {name!r} takes no {bad[0]!r}; it takes "
+                         + (", ".join(takes) if takes else "no arguments"))
+    return conf
 
 
 def policy_names_help() -> str:
@@ -80,8 +122,15 @@ def policy_names_help() -> str:
     return ", ".join(POLICIES.names())
 
 
+class Parser(argparse.ArgumentParser):
+    """argparse's errors in one line (what was wrong, where to look), not a usage block."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="bench", description="LIBERO / LIBERO-Plus benchmark harness")
+    ap = Parser(prog="bench", description="LIBERO / LIBERO-Plus benchmark harness")
     sub = ap.add_subparsers(dest="cmd", required=True)
 
     r = sub.add_parser("run", help="run a sweep (resumes an existing run dir)")
@@ -174,7 +223,7 @@ def liberoplus_extra(a, suite: str | None = None) -> dict:
     for k in ("limit", "sample", "episodes_per_level"):
         if k in out and out[k] < 1:
             raise BenchError(f"--{k.replace('_', '-')} must be >= 1, got {out[k]}")
-    if out.get("task_suites") and suite == "libero_plus":
+    if out.get("task_suites") and suite in ("libero_plus", "libero_plus_sweep"):
         # as --suite takes them (libero_long is libero_10), and only the four that LIBERO-Plus
         # perturbs. Every value accepted before this was already in this form, so no run's
         # config (and default --out) changes; the sweep keeps its names as given.
@@ -186,7 +235,8 @@ def liberoplus_extra(a, suite: str | None = None) -> dict:
         if bad:
             raise BenchError(f"--task-suites: {', '.join(bad)} is not a LIBERO-Plus suite; "
                              f"choose from {', '.join(PLUS_SUITES)}")
-        out["task_suites"] = ",".join(names)
+        if suite == "libero_plus":
+            out["task_suites"] = ",".join(names)
     for k in ("dimensions", "task_suites"):
         names = [x.strip() for x in (out.get(k) or "").split(",") if x.strip()]
         dup = sorted({x for x in names if names.count(x) > 1})
@@ -241,18 +291,24 @@ def cmd_run(a) -> int:
             "by episode (it declares neither shareable nor batched), so interleaved episodes "
             f"would mix; pass --ray-policy-actors {a.workers} (one each) or leave it out")
     suite = canonical_suite(a.suite)
+    known = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_long",
+             "libero_90", "libero_plus", "libero_plus_sweep")
+    if suite not in known:
+        import difflib
+        near = difflib.get_close_matches(a.suite, known, n=1)
+        raise BenchError(f"--suite {a.suite!r} is not a suite" + (
+            f" (did you mean {near[0]}?)" if near else "") + f"; choose from {', '.join(known)}")
     if a.episodes_per_task is not None and suite in ("libero_plus", "libero_plus_sweep"):
         raise BenchError(f"--episodes-per-task does not apply to {suite} (" + (
             "one episode per official variant, as upstream runs them; --sample or --limit "
             "select variants" if suite == "libero_plus" else "use --episodes-per-level") + ")")
-    if a.retries < 0 or not math.isfinite(a.episode_timeout) or a.episode_timeout <= 0:
-        raise BenchError("--retries must be >= 0 and --episode-timeout > 0")
-    pconf = {}
-    for kv in a.policy_arg:
-        pconf.update(parse_kv(kv, "--policy-arg"))
-    for flag in ("checkpoint", "stats", "device", "dtype", "url"):
-        if getattr(a, flag):
-            pconf[flag] = getattr(a, flag)
+    if a.retries < 0:
+        raise BenchError(f"--retries must be >= 0, got {a.retries}")
+    if not math.isfinite(a.episode_timeout) or a.episode_timeout <= 0:
+        raise BenchError(f"--episode-timeout must be a finite number of seconds > 0, got "
+                         f"{a.episode_timeout}")
+    pconf = policy_config(pcls, a.policy, a.policy_arg, {
+        f: getattr(a, f) for f in ("checkpoint", "stats", "device", "dtype", "url")})
     # A policy may map its own knobs (e.g. wait_steps=...) onto the protocol; flags win.
     ov = getattr(pcls, "protocol_overrides", lambda c: {})(pconf)
     cfg = RunConfig(
@@ -283,8 +339,7 @@ def cmd_run(a) -> int:
                        retry_errors=a.retry_errors, hard_reset=a.hard_reset, command=tuple(sys.argv),
                        quiet=a.quiet, executor=a.executor, ray_address=a.ray_address,
                        ray_policy_actors=a.ray_policy_actors, envs_per_worker=a.envs_per_worker)
-    print(f"run dir: {out}", file=sys.stderr)
-    summary = run(cfg, opts)
+    summary = run(cfg, opts)  # it says "run dir: OUT" once the dir is open (nothing refused)
     print(summary.line(), file=sys.stderr)
     return 1 if summary.errors else 0
 

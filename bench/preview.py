@@ -170,12 +170,22 @@ def cmd_preview(a) -> int:
         raise BenchError(f"-o {a.out}: give a .png or .jpg file name")
     if out.is_dir():
         raise BenchError(f"-o {a.out} is a folder; give a .png or .jpg file name in it")
+    if out.parent.exists() and not out.parent.is_dir():
+        raise BenchError(f"-o {a.out}: {out.parent} is a file, not a folder; give a path in a "
+                         "folder")
     if not out.parent.is_dir():
         raise BenchError(f"-o {a.out}: the folder {out.parent} does not exist; create it first")
-    if a.cell < 16 or a.wait_steps < 0:
-        raise BenchError("--cell must be >= 16 and --wait-steps >= 0")
+    if not 16 <= a.cell <= 1024:  # the range bench run's --image-size takes
+        raise BenchError(f"--cell must be in 16..1024, got {a.cell}")
+    if a.wait_steps < 0:
+        raise BenchError(f"--wait-steps must be >= 0, got {a.wait_steps}")
     if not 0 <= a.seed < 2 ** 32:  # what numpy's and MuJoCo's seeding take
         raise BenchError(f"--seed must be in 0..{2 ** 32 - 1}, got {a.seed}")
+    from bench.suites import LIBERO_SUITES
+
+    if canonical_suite(a.suite) not in LIBERO_SUITES + ("libero_plus", "libero_plus_sweep"):
+        raise BenchError(f"--suite {a.suite!r} is not a LIBERO suite; choose from "
+                         f"{', '.join(LIBERO_SUITES)}")
     if canonical_suite(a.suite).startswith("libero_plus"):
         raise BenchError(f"preview shows a LIBERO suite's scene under --perturb levels; "
                          f"{a.suite} is a list of variants: pass the LIBERO suite it perturbs "

@@ -150,6 +150,7 @@ def run(cfg: RunConfig, opts: ExecOptions) -> Summary:
                 "another version of the harness?); pass a new --out")
 
     done = rd.open(cfg.as_dict(), manifest, check=same_plan)
+    print(f"run dir: {opts.out}", file=sys.stderr)
     try:
         mine = specs[opts.shard[0]::opts.shard[1]] if opts.shard else specs
         todo = [s for s in mine if s.episode_key not in done

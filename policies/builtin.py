@@ -19,6 +19,8 @@ class NoopPolicy(Policy):
 
     def __init__(self, chunk: int = 5):
         super().__init__(chunk=int(chunk))
+        if int(chunk) < 1:
+            raise ValueError(f"chunk must be >= 1, got {chunk}")
         self.chunk = int(chunk)
 
     def act(self, obs):
@@ -34,6 +36,8 @@ class RandomPolicy(Policy):
         super().__init__(scale=float(scale), chunk=int(chunk), seed_offset=int(seed_offset))
         if not 0 < float(scale) <= 1:
             raise ValueError(f"scale must be in (0, 1], got {scale}")
+        if int(chunk) < 1:
+            raise ValueError(f"chunk must be >= 1, got {chunk}")
         self.scale, self.chunk, self.seed_offset = float(scale), int(chunk), int(seed_offset)
         self._rng = np.random.default_rng(0)
 

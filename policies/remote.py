@@ -123,7 +123,8 @@ class RemotePolicy(Policy):
         if config:
             raise ValueError(f"unknown policy arg(s) {', '.join(sorted(config))}")
         if not url.startswith(("ws://", "wss://")):
-            raise BenchError(f"remote needs --url ws://HOST:PORT, got {url!r}")
+            raise BenchError(f"remote needs a ws://HOST:PORT url (bench run --url, or --policy-arg "
+                             f"url=...), got {url!r}")
         if not (int(send_size) >= 0 and int(retries) >= 0 and float(timeout) > 0
                 and float(connect_wait) >= 0 and float(backoff) >= 0):
             raise ValueError("send_size, retries, backoff and connect_wait must be >= 0 and "

@@ -247,19 +247,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_serve(a) -> int:
-    from bench.cli import parse_kv
-    from policies import make_policy
+    from bench.cli import policy_config
+    from policies import make_policy, policy_class
 
     if a.max_batch < 1 or not 0 <= a.max_wait_ms < float("inf") or a.max_frame_bytes < 1024:
         raise BenchError("--max-batch must be >= 1, --max-wait-ms >= 0, --max-frame-bytes >= 1024")
     if not 0 <= a.port <= 65535:
         raise BenchError(f"--port must be in 0..65535, got {a.port}")
-    config = {}
-    for kv in a.policy_arg:
-        config.update(parse_kv(kv, "--policy-arg"))
-    for flag in ("checkpoint", "stats", "device", "dtype"):
-        if getattr(a, flag):
-            config[flag] = getattr(a, flag)
+    if a.seed is not None and not 0 <= a.seed < 2 ** 32:  # what numpy's and MuJoCo's seeding take
+        raise BenchError(f"--seed must be in 0..{2 ** 32 - 1}, got {a.seed}")
+    config = policy_config(policy_class(a.policy), a.policy, a.policy_arg,
+                           {f: getattr(a, f) for f in ("checkpoint", "stats", "device", "dtype")})
     api_key = a.api_key or os.environ.get("BENCH_API_KEY")
     if a.host not in ("127.0.0.1", "localhost", "::1") and not api_key:
         print(f"warning: serving on {a.host} without an API key", file=sys.stderr)
@@ -291,7 +289,9 @@ def register_cli(subparsers, commands: dict) -> None:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="bench serve", description=__doc__.split("\n")[0])
+    from bench.cli import Parser
+
+    p = Parser(prog="bench serve", description=__doc__.split("\n")[0])
     add_arguments(p)
     a = p.parse_args(argv)
     try:

@@ -371,7 +371,14 @@ class WamPolicy(Policy):
     @classmethod
     def protocol_overrides(cls, config: dict) -> dict:
         """Runner knobs given as policy args (``wait_steps``, ``replan_steps``) for bench run."""
-        return {k: int(config[k]) for k in ("wait_steps", "replan_steps") if k in config}
+        out = {}
+        for k, low in (("wait_steps", 0), ("replan_steps", 1)):
+            if k in config:
+                v = config[k]
+                if type(v) is not int or v < low:
+                    raise BenchError(f"--policy-arg {k}={v!r}: must be a whole number >= {low}")
+                out[k] = v
+        return out
 
     def reset(self, episode: EpisodeInfo) -> None:
         self.seeds.reset(episode)

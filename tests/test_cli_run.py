@@ -101,7 +101,16 @@ def test_kill_9_then_resume_completes_exactly_the_missing(tmp_path):
 
 @pytest.mark.parametrize("args, msg", [
     (["--policy", "randm"], "Unknown policy 'randm'. Did you mean 'random'?"),
-    (["--suite", "libero_spatail"], "Unknown suite"),
+    (["--suite", "libero_spatail"], "is not a suite (did you mean libero_spatial?)"),
+    (["--suite", "libero_plsu", "--dimensions", "camera"], "did you mean libero_plus?"),
+    (["--suite", "libero_plus_sweep", "--task-suites", "foo"],
+     "--task-suites: foo is not a LIBERO-Plus suite"),
+    (["--tasks", "0-100000000"], "--tasks names more than 100,000 values"),
+    (["--retries", "-1"], "--retries must be >= 0, got -1"),
+    (["--policy", "fastwam", "--policy-arg", "wait_steps=abc"],
+     "--policy-arg wait_steps='abc': must be a whole number >= 0"),
+    (["--policy", "fastwam", "--policy-arg", "replan_steps=2.5"], "whole number >= 1"),
+    (["--device", "cuda"], "--device: policy 'random' takes no 'device'; it takes scale, chunk"),
     (["--tasks", "12"], "out of range"),
     (["--episodes-per-task", "60"], "1..50"),
     (["--seeds", "0"], "--seeds"),
@@ -126,12 +135,14 @@ def test_kill_9_then_resume_completes_exactly_the_missing(tmp_path):
     (["--tasks", ""], "--tasks is empty; give a value or leave it out"),
     (["--seed-list", " "], "--seed-list is empty"),
     (["--protocol", ""], "--protocol is empty"),
-    (["--episode-timeout", "nan"], "--episode-timeout > 0"),
+    (["--episode-timeout", "nan"], "--episode-timeout must be a finite number of seconds > 0"),
+    (["--episode-timeout", "inf"], "got inf"),
     (["--perturb", "light:level=1,level=2"], "gives level twice"),
     (["--seeds", "3", "--seed-list", "7"], "not both"),
     (["--policy", "json:JSONDecoder"], "is not a policy"),
     (["--policy", ".x:Y"], "Cannot load policy '.x:Y'"),
-    (["--policy-arg", "sclae=0.5"], "unexpected keyword argument 'sclae'"),
+    (["--policy-arg", "sclae=0.5"], "--policy-arg sclae: policy 'random' takes no 'sclae'; it "
+                                    "takes scale, chunk, seed_offset"),
 ])
 def test_bad_input_is_one_line(tmp_path, args, msg):
     base = {"--policy": "random", "--suite": "libero_spatial", "--tasks": "0"}
@@ -142,7 +153,27 @@ def test_bad_input_is_one_line(tmp_path, args, msg):
     assert p.returncode == 2, p.stderr
     err = [ln for ln in p.stderr.splitlines() if ln.startswith("error:")]
     assert len(err) == 1 and msg in err[0] and "Traceback" not in p.stderr
-    assert not (tmp_path / "r" / "episodes.csv").exists()
+    assert len(p.stderr.strip().splitlines()) == 1, p.stderr  # no "run dir:" for a refused run
+    assert not (tmp_path / "r").exists()
+
+
+def test_argparse_errors_and_repeated_policy_args_are_one_line(tmp_path):
+    for cmd in (["run", "--policy", "random", "--suite", "libero_spatial", "--seeds", "abc"],
+                ["run", "--policy", "random"], ["report", str(tmp_path), "--format", "xml"],
+                ["serve", "--policy", "random", "--port", "x"]):
+        p = run_bench(*cmd)
+        assert p.returncode == 2 and p.stdout == "" and "Traceback" not in p.stderr
+        lines = p.stderr.strip().splitlines()
+        assert len(lines) == 1 and ": error: " in lines[0] and "--help)" in lines[0], p.stderr
+    p = run_bench("run", "--policy", "random", "--suite", "libero_spatial", "--policy-arg",
+                  "chunk=1", "--policy-arg", "scale=0.5,chunk=2", "--out", str(tmp_path / "r"))
+    assert p.returncode == 2 and p.stderr.strip() == (
+        "error: --policy-arg chunk is given twice ('chunk=1' and 'scale=0.5,chunk=2'); give it "
+        "once")
+    p = run_bench("run", "--policy", "remote", "--suite", "libero_spatial", "--policy-arg",
+                  "url=ws://a:1", "--url", "ws://b:2", "--out", str(tmp_path / "r"))
+    assert p.returncode == 2 and "--url and --policy-arg url= both set url" in p.stderr
+    assert not (tmp_path / "r").exists()
 
 
 def test_killing_the_parent_alone_takes_its_workers_with_it(tmp_path):
@@ -310,9 +341,14 @@ def test_an_empty_cuda_visible_devices_still_renders(tmp_path, monkeypatch):
     (["-o", "no_such_dir/sheet.png"], "does not exist; create it first"),
     (["--init-state", "50"], "--init-state 50 out of range for libero_spatial task 0 (0..49)"),
     (["--init-state", "-1"], "out of range"),
+    (["--cell", "5000"], "--cell must be in 16..1024, got 5000"),
+    (["--suite", "nope"], "--suite 'nope' is not a LIBERO suite"),
+    (["-o", "a_file/sheet.png"], "is a file, not a folder"),
 ])
 def test_preview_bad_input_is_one_line_before_any_rendering(tmp_path, args, msg):
-    args = [a.replace("no_such_dir", str(tmp_path / "no_such_dir")) for a in args]
+    (tmp_path / "a_file").write_text("")
+    args = [a.replace("no_such_dir", str(tmp_path / "no_such_dir"))
+            .replace("a_file", str(tmp_path / "a_file")) for a in args]
     if "-o" not in args:
         args += ["-o", str(tmp_path / "s.png")]
     p = run_bench("preview", "--suite", "libero_spatial", "--task", "0", "--quiet", *args)
@@ -391,6 +427,10 @@ def test_report_serve_preview_bad_input_is_one_line(tmp_path):
     assert f"cannot listen on 127.0.0.1:{port}" in p.stderr
     p = run_bench("serve", "--policy", "noop", "--max-wait-ms", "nan")
     assert p.returncode == 2 and "--max-wait-ms >= 0" in p.stderr
+    p = run_bench("serve", "--policy", "random", "--seed", "-1")
+    assert p.returncode == 2 and p.stderr.strip() == "error: --seed must be in 0..4294967295, got -1"
+    p = run_bench("serve", "--policy", "remote")
+    assert p.returncode == 2 and "(bench run --url, or --policy-arg url=...)" in p.stderr
     p = run_bench("preview", "--suite", "libero_plus", "-o", str(tmp_path / "x.png"))
     assert p.returncode == 2 and "list of variants" in p.stderr and "Traceback" not in p.stderr
     p = run_bench("preview", "--seed", "-1", "-o", str(tmp_path / "x.png"))
