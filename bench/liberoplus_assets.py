@@ -50,6 +50,7 @@ import hashlib
 import json
 import os
 import re
+import time
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from functools import lru_cache
@@ -357,6 +358,53 @@ def cache_root() -> Path:
     return cache_home() / "liberoplus_assets"
 
 
+#: every file of a --liberoplus-assets DIR that prepare() read in this process, by DIR: the
+#: content the planned scenes are built from (assets_fingerprint)
+_READ: dict[str, set[str]] = {}
+
+
+def _read(assets: Path, f: Path) -> None:
+    _READ.setdefault(str(assets), set()).add(str(f))
+
+
+def assets_fingerprint(assets_dir: str) -> str | None:
+    """sha256 over (path relative to DIR, content sha256) of every file the planned scenes read
+    from DIR (scene and object xml, the textures and meshes they reference), or None when the
+    plan read none. A file's digest is remembered in the cache by (size, mtime, inode), so only
+    a first start (or a changed file) reads the files: a few GB at most for a whole sweep."""
+    assets = Path(os.path.abspath(os.path.expanduser(assets_dir)))
+    files = sorted(_READ.get(str(assets), ()))
+    if not files:
+        return None
+    memo_path = cache_root() / "file_sha256.json"
+    try:
+        memo = json.loads(memo_path.read_text(encoding="utf-8"))
+        memo = memo if isinstance(memo, dict) else {}
+    except (OSError, ValueError):
+        memo = {}
+    lines, changed = [], False
+    for f in files:
+        try:
+            st = os.stat(f)
+            key = [st.st_size, st.st_mtime_ns, st.st_ino]
+            m = memo.get(f)
+            if not (isinstance(m, list) and m[:3] == key):
+                with open(f, "rb") as fh:
+                    m = key + [hashlib.file_digest(fh, "sha256").hexdigest()]
+                # a file written in the last seconds may be written again within the clock's
+                # granularity, same size and mtime: its digest is not remembered (racy git)
+                if time.time_ns() - st.st_mtime_ns > 2e9:
+                    memo[f], changed = m, True
+        except OSError as e:
+            raise BenchError(f"--liberoplus-assets {assets}: cannot read {f} ({e.strerror}); "
+                             f"{WHAT_DIR_IS}") from None
+        lines.append(f"{os.path.relpath(f, assets)}\t{m[3]}\n")
+    if changed:
+        memo_path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write(memo_path, json.dumps(memo, sort_keys=True))
+    return hashlib.sha256("".join(lines).encode()).hexdigest()
+
+
 def _missing(assets: Path, path: Path, why: str) -> BenchError:
     return BenchError(f"--liberoplus-assets {assets}: missing {path} ({why}); {WHAT_DIR_IS}")
 
@@ -367,6 +415,7 @@ def _resolved_xml(assets: Path, path: Path, why: str, styles: dict | None = None
     wall style names) also checks the textures LIBERO's arenas swap in beside texplane/tex-wall."""
     if not path.is_file():
         raise _missing(assets, path, why)
+    _read(assets, path)
     try:
         tree = ET.parse(path)
     except ET.ParseError as e:
@@ -378,6 +427,7 @@ def _resolved_xml(assets: Path, path: Path, why: str, styles: dict | None = None
         f = Path(os.path.abspath(os.path.join(path.parent, node.get("file"))))
         if not f.is_file():
             raise _missing(assets, f, f"referenced by {path.name}")
+        _read(assets, f)
         node.set("file", str(f))
     if styles is not None:
         for tex, kind in (("texplane", "floor"), ("tex-wall", "wall")):
@@ -393,6 +443,7 @@ def _resolved_xml(assets: Path, path: Path, why: str, styles: dict | None = None
                 f = Path(node.get("file")).parent / fname
                 if not f.is_file():
                     raise _missing(assets, f, f"{kind} style {style!r} of {path.name}")
+                _read(assets, f)
     return ET.tostring(root, encoding="unicode")
 
 

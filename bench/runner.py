@@ -97,15 +97,25 @@ def _hms(s: float) -> str:
 
 
 def input_fingerprint(cfg: RunConfig) -> dict:
-    """The content of input files the config names by path only: --classification sets the
-    difficulty levels rows carry (not their keys), so a resume must not change it silently."""
+    """The content of input files the config names by path only, so a resume (or another
+    shard's machine) cannot change it silently: --classification sets the difficulty levels
+    rows carry (not their keys); --liberoplus-assets DIR holds the scenes, textures and meshes
+    the light, background and add variants are built from (call after plan(cfg), which reads
+    them)."""
+    out = {}
     path = cfg.extra.get("classification")
-    if not path:
-        return {}
-    try:
-        return {"classification_sha256": hashlib.sha256(Path(path).read_bytes()).hexdigest()}
-    except OSError as e:
-        raise BenchError(f"--classification {path} cannot be read ({e.strerror})") from None
+    if path:
+        try:
+            out["classification_sha256"] = hashlib.sha256(Path(path).read_bytes()).hexdigest()
+        except OSError as e:
+            raise BenchError(f"--classification {path} cannot be read ({e.strerror})") from None
+    if cfg.extra.get("liberoplus_assets"):
+        from bench.liberoplus_assets import assets_fingerprint
+
+        sha = assets_fingerprint(cfg.extra["liberoplus_assets"])
+        if sha:
+            out["liberoplus_assets_sha256"] = sha
+    return out
 
 
 def run(cfg: RunConfig, opts: ExecOptions) -> Summary:

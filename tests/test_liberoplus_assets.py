@@ -253,3 +253,44 @@ def test_floor_style_variant_registers_upstream_style(tmp_path):
     assert cls.__mro__[1] is TASK_MAPPING["libero_floor_manipulation"]
     assert STYLE_MAPPING["floor"]["CarbonFiber001_COL_6K"] == "CarbonFiber001_COL_6K.png"
     assert "floor" in REGION_SAMPLERS[desc["problem_class"].lower()]
+
+
+def test_the_assets_content_is_fingerprinted_so_an_edit_under_one_path_is_seen(tmp_path):
+    """--liberoplus-assets is recorded by path, and the episode keys do not change with the
+    files in it: the manifest fingerprints the content of every file the planned scenes read
+    (a resume after an edit, or a shard machine with another copy at the same path, is then
+    refused as another environment). A touch is not an edit."""
+    from bench.errors import SpecMismatch
+    from bench.liberoplus_assets import _READ
+    from bench.plan import RunConfig, plan
+    from bench.results import RunDir
+    from bench.runner import input_fingerprint
+
+    assets = make_fake_assets(tmp_path / "a")
+    cfg = RunConfig(policy="noop", suite="libero_plus", extra={
+        "liberoplus_assets": str(assets), "dimensions": "background", "task_suites": SUITE,
+        "limit": 1})
+
+    def fingerprint():
+        _READ.clear()
+        assert [s.task_name for s in plan(cfg)] == [TABLE]
+        return input_fingerprint(cfg)
+
+    first = fingerprint()
+    assert set(first) == {"liberoplus_assets_sha256"}
+    tex = assets / "textures" / "fake_Cobblestone01_GLOSS_6K.png"  # the table variant's texture
+    os.utime(tex, ns=(10**18, 10**18))
+    assert fingerprint() == first
+    data = tex.read_bytes()
+    rd = RunDir(tmp_path / "r")
+    rd.open({"a": 1}, {"fingerprint": first})
+    rd.append({"episode_key": "k", "policy": "noop", "suite": "libero_plus", "status": "ok",
+               "success": 0, "seed": 7})
+    rd.close()
+    tex.write_bytes(data[:-1] + bytes([data[-1] ^ 1]))
+    with pytest.raises(SpecMismatch, match="liberoplus_assets_sha256"):
+        RunDir(tmp_path / "r").open({"a": 1}, {"fingerprint": fingerprint()})
+    tex.write_bytes(data)
+    assert fingerprint() == first
+    (assets / TABLE_XML).write_text((assets / TABLE_XML).read_text() + "\n")
+    assert fingerprint() != first
