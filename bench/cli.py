@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import collections
 import dataclasses
 import math
 import os
@@ -75,7 +76,6 @@ def int_list(text: str, what: str) -> tuple[int, ...]:
                 out.append(int(part))
     except ValueError:
         raise BenchError(f"{what} must be comma-separated integers (or ranges a-b), got {text!r}") from None
-    import collections
     dup = sorted(x for x, n in collections.Counter(out).items() if n > 1)
     if dup:
         raise BenchError(f"{what} lists {', '.join(map(str, dup))} more than once: {text!r}")
