@@ -87,11 +87,13 @@ def episode_steps(env, policy, spec, init_state, perturbations=(), recorder=None
     # a step is asked for images only if someone reads them after it (the recorder, or the
     # policy at the query that follows), so the steps in between render nothing
     query_images = bool(policy.needs_images) and spec.max_steps > 0
+    if recorder and spec.wait_steps == 0:  # the first frame the policy sees is the reset's
+        recorder.add(_phase("render", env.images))
     for i in range(spec.wait_steps):
         obs, *_ = _phase("step", env.step, noop,
                          bool(recorder) or (query_images and i == spec.wait_steps - 1))
         if recorder:
-            _phase("render", recorder.add, _phase("render", env.images))
+            recorder.add(_phase("render", env.images))  # never raises: a side output
     plan: collections.deque = collections.deque()
     steps, success = 0, False
     short = None  # the fewest rows of a chunk shorter than replan_steps: replanned sooner
@@ -127,7 +129,7 @@ def episode_steps(env, policy, spec, init_state, perturbations=(), recorder=None
             return ended("sim_unstable", e.message)
         steps += 1
         if recorder:
-            _phase("render", recorder.add, _phase("render", env.images))
+            recorder.add(_phase("render", env.images))  # never raises: a side output
         if done:
             success = True
             break

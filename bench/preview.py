@@ -106,12 +106,25 @@ def render_sheet(suite: str, task: int, rows=None, cell: int = 128, seed: int = 
     env = LiberoEnv(t.bddl_file, image_size=cell, cameras=("agentview",))
     try:
         def shot(perts):
-            _, info = env.reset(seed=seed, options={"init_state": init[init_state],
-                                                    "perturbations": perts,
-                                                    "instruction": t.language})
-            for i in range(wait_steps):
-                env.step(NOOP_ACTION, render=i == wait_steps - 1)
-            return env.images()["agentview"], info["instruction"]
+            # a perturbation that adds objects builds its own scene, as a run's worker does
+            scene = t.bddl_file
+            for p, realised in perts:
+                if p.rebuilds_scene:
+                    scene = p.scene(scene, realised) or scene
+            e = env if scene == t.bddl_file else LiberoEnv(scene, image_size=cell,
+                                                            cameras=("agentview",))
+            try:
+                # fixtures where a run with this seed and init state puts them
+                _, info = e.reset(seed=seed, options={
+                    "init_state": init[init_state], "perturbations": perts,
+                    "instruction": t.language,
+                    "fixture_seed": [seed, zlib.crc32(suite.encode()), task, init_state]})
+                for i in range(wait_steps):
+                    e.step(NOOP_ACTION, render=i == wait_steps - 1)
+                return e.images()["agentview"], info["instruction"]
+            finally:
+                if e is not env:
+                    e.close()
 
         clean, text = shot([])
         sheet_rows = []
@@ -192,9 +205,14 @@ def cmd_preview(a) -> int:
                          "(libero_spatial, ...) with --perturb")
     rows = [parse_perturb(p) for p in a.perturb] or None
     setup_gl()
-    sheet = render_sheet(canonical_suite(a.suite), a.task, rows, cell=a.cell, seed=a.seed,
-                         init_state=a.init_state, wait_steps=a.wait_steps,
-                         progress=None if a.quiet else lambda s: print(s, file=sys.stderr))
+    from bench.errors import EpisodeError
+
+    try:
+        sheet = render_sheet(canonical_suite(a.suite), a.task, rows, cell=a.cell, seed=a.seed,
+                             init_state=a.init_state, wait_steps=a.wait_steps,
+                             progress=None if a.quiet else lambda s: print(s, file=sys.stderr))
+    except EpisodeError as e:  # a scene that cannot be built or reset with these perturbations
+        raise BenchError(f"preview: {e}; try other --perturb parameters") from None
     if not cv2.imwrite(a.out, sheet[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 9]):
         raise BenchError(f"could not write {a.out!r} (is the folder writable?)")
     print(f"wrote {a.out} ({sheet.shape[1]}x{sheet.shape[0]})", file=sys.stderr)

@@ -218,7 +218,8 @@ class LocalExecutor:
                      "parent_pid": os.getpid(),
                      "protocol": cfg.protocol, "hard_reset": opts.hard_reset,
                      "render_every_step": opts.render_every_step,
-                     "video_dir": str(rd.path / "videos") if opts.video else None,
+                     # absolute: a Ray actor does not share the driver's working directory
+                     "video_dir": str((rd.path / "videos").resolve()) if opts.video else None,
                      "env": {k: os.environ[k] for k in ("MUJOCO_GL", "PYOPENGL_PLATFORM",
                                                         "LIBERO_CONFIG_PATH") if k in os.environ}}
         if opts.workers > 1 and "LP_NUM_THREADS" not in os.environ:

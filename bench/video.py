@@ -1,7 +1,10 @@
 """One mp4 per episode, [agentview | wrist] side by side, named by task, init, seed and outcome.
 
 Frames go to a temporary file named by the episode key (unique across workers), renamed once the
-outcome is known, so no worker ever overwrites another's video.
+outcome is known, so no worker ever overwrites another's video. A video is a side output: a
+recording that fails (the folder cannot be written, the disk is full, the encoder refuses a
+frame) never raises into the episode. ``close`` says what was lost and the row is flagged
+``video_lost``; the episode's outcome stands.
 """
 
 from __future__ import annotations
@@ -15,32 +18,83 @@ import numpy as np
 class Recorder:
     def __init__(self, video_dir, spec, fps: int = 20):
         self.dir = Path(video_dir)
-        self.dir.mkdir(parents=True, exist_ok=True)
         self.stem = (f"{spec.task_suite}_task{spec.task_id:02d}_{spec.dimension}"
                      f"_init{spec.init_state:02d}_seed{spec.seed}_{spec.episode_key[:8]}")
-        self.tmp = self.dir / f".{self.stem}.partial.mp4"
+        # out of videos/ itself, so that videos/*.mp4 are finished videos only
+        self.tmp = self.dir / ".partial" / f"{self.stem}.mp4"
         self.fps = fps
         self._writer = None
+        self._shape = None
+        self.frames = 0
+        self.lost: str | None = None  # why this video is lost, once it is
+        try:
+            self.tmp.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            self.lost = f"cannot create {self.dir} ({e.strerror})"
 
     def add(self, images: dict) -> None:
-        import cv2
+        if self.lost:
+            return
+        try:
+            import cv2
 
-        frame = np.concatenate([images[k] for k in ("agentview", "wrist") if k in images], axis=1)
-        if self._writer is None:
-            h, w = frame.shape[:2]
-            self._writer = cv2.VideoWriter(str(self.tmp), cv2.VideoWriter_fourcc(*"mp4v"),
-                                           self.fps, (w, h))
-        self._writer.write(np.ascontiguousarray(frame[:, :, ::-1]))
+            frame = np.concatenate([images[k] for k in ("agentview", "wrist") if k in images],
+                                   axis=1)
+            if self._writer is None:
+                self._shape = frame.shape
+                h, w = frame.shape[:2]
+                self._writer = cv2.VideoWriter(str(self.tmp), cv2.VideoWriter_fourcc(*"mp4v"),
+                                               self.fps, (w, h))
+                if not self._writer.isOpened():
+                    self.lost = f"OpenCV cannot open {self.tmp} for writing"
+                    return
+            if frame.shape != self._shape:  # OpenCV would drop it without a word
+                self.lost = f"frame {self.frames} is {frame.shape}, not {self._shape}"
+                return
+            self._writer.write(np.ascontiguousarray(frame[:, :, ::-1]))
+            self.frames += 1
+        except Exception as e:  # noqa: BLE001 - a side output never fails the episode
+            self.lost = f"{type(e).__name__}: {e}"
 
-    def close(self, success: bool) -> Path | None:
-        if self._writer is None:
+    def close(self, success: bool) -> str | None:
+        """Finish the video under its outcome's name; returns why it was lost, or None."""
+        if self._writer is None and not self.lost:
             return None
-        self._writer.release()
-        final = self.dir / f"{self.stem}_{'success' if success else 'failure'}.mp4"
-        os.replace(self.tmp, final)
-        return final
+        try:
+            if self._writer is not None:
+                self._writer.release()
+            if self.lost:
+                return self.lost
+            size = self.tmp.stat().st_size
+            if size == 0:
+                self.lost = f"{self.tmp.name} is empty after {self.frames} frames (disk full?)"
+                return self.lost
+            with open(self.tmp, "rb+") as f:  # on disk before the name says it is done
+                os.fsync(f.fileno())
+            final = self.dir / f"{self.stem}_{'success' if success else 'failure'}.mp4"
+            other = self.dir / f"{self.stem}_{'failure' if success else 'success'}.mp4"
+            os.replace(self.tmp, final)
+            # a run killed after an earlier attempt's rename but before its row: that attempt's
+            # video of the other outcome must not stay beside this one
+            other.unlink(missing_ok=True)
+            return None
+        except OSError as e:
+            self.lost = f"{type(e).__name__}: {e}"
+            return self.lost
+        finally:
+            if self.lost:
+                self._discard()
 
     def abort(self) -> None:
         if self._writer is not None:
-            self._writer.release()
+            try:
+                self._writer.release()
+            except Exception:  # noqa: BLE001
+                pass
+        self._discard()
+
+    def _discard(self) -> None:
+        try:
             self.tmp.unlink(missing_ok=True)
+        except OSError:
+            pass

@@ -162,10 +162,7 @@ class Worker:
             if self.video_dir:
                 from bench.video import Recorder
 
-                try:
-                    st["recorder"] = Recorder(self.video_dir, spec)
-                except Exception as e:  # e.g. the videos dir cannot be written
-                    raise EpisodeError("render", f"video: {type(e).__name__}: {e}") from None
+                st["recorder"] = Recorder(self.video_dir, spec)  # never raises: a side output
             st["gen"] = episode_steps(env, self.policy, spec, self.init_state(spec), perts,
                                       st["recorder"], strict_chunks=self.strict_chunks)
             self.advance(st, None)
@@ -195,11 +192,11 @@ class Worker:
             if short is not None:  # its chunks were shorter than the protocol's replan
                 self.flag(st["row"], "short_chunk")
             if st["recorder"]:
-                try:
-                    st["recorder"].close(bool(out["success"]))
-                except Exception as e:  # the episode ran: its row stands, the video is lost
-                    print(f"warning: video of {st['spec'].episode_key} not saved: "
-                          f"{type(e).__name__}: {e}", file=sys.stderr)
+                lost = st["recorder"].close(bool(out["success"]))
+                if lost:  # the episode ran: its row stands, flagged; the video is lost
+                    self.flag(st["row"], "video_lost")
+                    print(f"warning: video of {st['spec'].episode_key} not saved: {lost}",
+                          file=sys.stderr)
             self.finish(st)
         except (EpisodeError, BenchError) as e:
             self.fail(st, e)

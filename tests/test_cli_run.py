@@ -262,7 +262,7 @@ def test_video_one_mp4_per_episode_named_by_outcome(tmp_path):
     run_bench("run", "--policy", "random", "--suite", "libero_object", "--tasks", "1",
               "--episodes-per-task", "2", "--out", str(out), "--video", *FAST, check=True)
     vids = sorted((out / "videos").glob("*.mp4"))
-    assert len(vids) == 2 and not list((out / "videos").glob(".*partial*"))
+    assert len(vids) == 2 and not list((out / "videos" / ".partial").iterdir())
     rs = {r["episode_key"][:8]: r for r in rows(out)}
     for v in vids:
         assert v.name.startswith("libero_object_task01_clean_init0") and v.name.endswith("_failure.mp4")
@@ -273,6 +273,32 @@ def test_video_one_mp4_per_episode_named_by_outcome(tmp_path):
         ok, frame = cap.read()
         assert ok and frame.shape == (64, 128, 3)  # agentview | wrist
         assert n == 2 + 6  # wait steps + policy steps
+
+
+def test_a_video_that_cannot_be_written_flags_the_row_and_keeps_its_outcome(tmp_path):
+    """A video is a side output: shard 1 of the run cannot write its videos (the folder is
+    read-only to it), so its episode is still an ok row, counted, flagged video_lost, and no
+    half-written file is left."""
+    out = tmp_path / "run"
+    cmd = ["run", "--policy", "random", "--suite", "libero_object", "--tasks", "1",
+           "--episodes-per-task", "2", "--out", str(out), "--video", *FAST]
+    run_bench(*cmd, "--shard", "0/2", check=True)
+    (out / "videos" / ".partial").chmod(0o555)
+    try:
+        p = subprocess.run((["setpriv", "--bounding-set=-dac_override,-dac_read_search"]
+                            if os.geteuid() == 0 else []) + bench_cmd(*cmd, "--shard", "1/2"),
+                           capture_output=True, text=True, timeout=300, cwd=ROOT)
+    finally:
+        (out / "videos" / ".partial").chmod(0o755)
+    assert p.returncode == 0, p.stderr
+    assert "not saved: OpenCV cannot open" in p.stderr and "Traceback" not in p.stderr
+    from bench.results import read_rows
+    by_shard = {r["episode_key"]: r for f in out.glob("episodes.shard*.csv") for r in read_rows(f)}
+    assert len(by_shard) == 2 and all(r["status"] == "ok" for r in by_shard.values())
+    flagged = [r for r in by_shard.values() if "video_lost" in r["flags"].split(";")]
+    assert len(flagged) == 1 and flagged[0]["success"] in ("0", "1")
+    assert len(list((out / "videos").glob("*.mp4"))) == 1
+    assert not list((out / "videos" / ".partial").iterdir())
 
 
 def test_envs_per_worker_steps_in_lockstep_with_one_batched_call(tmp_path):

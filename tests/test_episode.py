@@ -163,3 +163,28 @@ def test_real_env_counts_steps_and_renders_only_at_queries(libero_env, spatial_t
     assert out["steps"] == 11 and pol.calls == 3
     # Two cameras per query, nothing on the other 10 physics steps.
     assert libero_env.frames_rendered - before == 2 * 3
+
+
+def test_the_recorder_never_raises_and_says_what_it_lost(tmp_path):
+    """Real OpenCV writer: a frame of another size is lost, not dropped unseen; a finished video
+    replaces an earlier attempt's video of the other outcome; nothing partial is left."""
+    from bench.video import Recorder
+
+    s = spec(wait_steps=0)
+    frame = {"agentview": np.zeros((32, 32, 3), np.uint8), "wrist": np.zeros((32, 32, 3), np.uint8)}
+    r = Recorder(tmp_path / "v", s)
+    r.add(frame)
+    r.add({"agentview": np.zeros((16, 16, 3), np.uint8)})
+    assert "frame 1 is (16, 16, 3), not (32, 64, 3)" in r.close(True)
+    assert list((tmp_path / "v").rglob("*.mp4")) == []
+    stale = tmp_path / "v" / f"{r.stem}_failure.mp4"
+    stale.write_bytes(b"an earlier attempt's video")
+    r = Recorder(tmp_path / "v", s)
+    for _ in range(3):
+        r.add(frame)
+    assert r.close(True) is None
+    assert [p.name for p in (tmp_path / "v").rglob("*.mp4")] == [f"{r.stem}_success.mp4"]
+    (tmp_path / "f").write_text("")
+    r = Recorder(tmp_path / "f" / "v", s)  # a folder under a file: lost from the start
+    r.add(frame)
+    assert r.close(False).startswith("cannot create")
