@@ -23,12 +23,28 @@ POLICY_NAMES = {"fastwam": "Fast-WAM", "fastwam_joint": "Fast-WAM-Joint", "dream
                 "dreamwam_uncond": "DreamWAM-uncond"}
 
 
-def _rows(title, cols, names, measured, paper, digits):
+def _prompts(rows) -> dict[str, set]:
+    """The LIBERO-Plus prompt source(s) behind each measured label (a row without a manifest
+    says nothing)."""
+    out: dict[str, set] = {}
+    for r in rows:
+        run = r.get("_run")
+        if r.get("suite") == "libero_plus" and run is not None and run.manifest is not None:
+            extra = run.config.get("extra") or {}
+            out.setdefault(r.get("_label") or r["policy"], set()).add(
+                extra.get("prompt_source", "clean"))
+    return out
+
+
+def _rows(title, cols, names, measured, paper, digits, prompts=None):
     head = ["Policy", "source"] + [names[c] for c in cols] + ["Avg."]
     out = [f"### {title}: measured vs the DreamWAM paper (reference, two seeds)",
            "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for pol in (measured.policies() if measured else []):
-        out.append("| " + " | ".join([pol, "measured"] + [_cell_md(measured, pol, c) for c in cols]
+        src = "measured"
+        if prompts and prompts.get(pol, set()) - {"official"}:
+            src = "measured, clean prompts \u00b6"  # not the paper's condition: see the note
+        out.append("| " + " | ".join([pol, src] + [_cell_md(measured, pol, c) for c in cols]
                                      + [_avg_md(measured, pol)]) + " |")
         if measured.substitutes[pol]:
             out.append("| " + " | ".join(
@@ -41,11 +57,18 @@ def _rows(title, cols, names, measured, paper, digits):
     return "\n".join(out) + "\n"
 
 
-def reference_md(tables) -> str:
+def reference_md(tables, rows=()) -> str:
     by = {t.title: t for t in tables}
-    parts = [_rows("LIBERO-Plus", PLUS_COLS, PLUS_NAMES, by.get("LIBERO-Plus"), PAPER_PLUS, 2),
+    prompts = _prompts(rows)
+    parts = [_rows("LIBERO-Plus", PLUS_COLS, PLUS_NAMES, by.get("LIBERO-Plus"), PAPER_PLUS, 2,
+                   prompts),
              _rows("LIBERO", LIBERO_COLS, SUITE_COLUMNS, by.get("LIBERO"), PAPER_LIBERO, 2)]
-    return "\n".join(parts) + ("Reference rows are the paper's reported numbers, not measured "
+    clean = any(v - {"official"} for v in prompts.values())
+    return "\n".join(parts) + ((
+        "\u00b6 prompted with each variant's clean instruction (`--prompt-source clean`, the "
+        "default); upstream's LIBERO-Plus loop prompts with `task.language`, whose variant tag "
+        "leaks into the prompt, so these rows are not the paper's condition: rerun with "
+        "`--prompt-source official` to compare like with like.\n") if clean else "") + ("Reference rows are the paper's reported numbers, not measured "
                                f"here. * Avg. over the columns present only; {PARTIAL} from a run "
                                f"that has not finished or has error rows; {UNEVEN} seeds over "
                                f"different episodes; {SUBSET} fewer episodes per seed than the "

@@ -827,5 +827,5 @@ def render(paths, fmt: str = "md", detail: bool = False, compare=None, reference
     if reference:
         from bench.reference import reference_md
 
-        parts.append(reference_md(tables))
+        parts.append(reference_md(tables, rows))
     return "\n".join(p for p in parts if p)

@@ -831,3 +831,21 @@ def test_a_manifest_with_fields_of_the_wrong_type_is_one_line(tmp_path, edit):
     p = run_bench("report", str(d))
     assert p.returncode == 2 and "is not a manifest written by `bench run`" in p.stderr
     assert len(p.stderr.strip().splitlines()) == 1 and "Traceback" not in p.stderr
+
+
+def test_reference_marks_libero_plus_rows_prompted_otherwise_than_upstream(tmp_path):
+    """The paper's LIBERO-Plus rows ran upstream's prompts (task.language, tag and all); a run
+    on the default clean prompts is labelled as such beside them, one on official ones is not."""
+    clean = write(tmp_path, [row("fastwam", "libero_goal", 42, 1, dimension="camera", plus=True)],
+                  name="clean", manifest=manifest(1, policy="fastwam", suite="libero_plus",
+                                                  extra={}))
+    official = write(tmp_path, [row("dreamwam", "libero_goal", 42, 1, dimension="camera",
+                                    plus=True)],
+                     name="official", manifest=manifest(1, policy="dreamwam", suite="libero_plus",
+                                                        extra={"prompt_source": "official"}))
+    text = report.render([clean, official], reference="paper")
+    assert "| fastwam | measured, clean prompts \u00b6 |" in text
+    assert "| dreamwam | measured |" in text
+    assert "rerun with `--prompt-source official`" in text
+    only_official = report.render([official], reference="paper")
+    assert "\u00b6" not in only_official
