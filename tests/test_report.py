@@ -142,7 +142,8 @@ def manifest(n_planned, policy="p", **config):
 
 def test_unfinished_run_is_marked_provisional_everywhere(tmp_path):
     rows = [row("p", "libero_goal", 42, 1, dimension=d, plus=True) for d in report.PLUS_COLS]
-    d = write(tmp_path, rows, manifest=manifest(20060, suite="libero_plus"))
+    d = write(tmp_path, rows, manifest=manifest(20060, suite="libero_plus",
+                                              extra={"prompt_source": "official"}))
     md = report.render([d], reference="paper")
     assert "/run | p | libero_plus | 42 | 7 / 20060 | 0 | **incomplete** (\u2020) |" in md
     assert "| p | 100.00\u2020\u00a7 | 100.00\u2020\u00a7 |" in md and "| 100.00\u2020\u00a7 | 100.00\u2020\u00a7 |" in md
