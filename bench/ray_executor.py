@@ -75,9 +75,12 @@ def _actor_classes(ray):
 
         def run_batch(self, items):
             """A generator: Ray streams each row to the driver as its episode ends, so an
-            actor lost later in the batch costs only the episodes still running."""
+            actor lost later in the batch costs only the episodes still running. It first says
+            it has begun (the local worker's "start"): an actor that dies before that, dead or
+            unreachable when it was handed the batch, ran nothing of it."""
             from bench.spec import EpisodeSpec
 
+            yield {"batch_started": len(items)}
             self.worker.slots = max(self.worker.slots, len(items))
             try:
                 yield from self.worker.iter_batch(
@@ -196,9 +199,11 @@ class RayExecutor(LocalExecutor):
         self.actors, self.inflight = {}, {}
         self.pending = {}  # wid -> (actor, refs, started): replacements still starting
         self._state, self.last_loss = {}, ""
+        self.n_initial = max(1, min(self.opts.workers, len(todo)))  # later wids replace lost ones
+        self.ran = set()  # the env actors that have begun a batch
         remaining = len(todo)
         try:
-            for i in range(max(1, min(self.opts.workers, len(todo)))):
+            for i in range(self.n_initial):
                 self.admit(*self.start_actor(i), mine)
             while remaining:
                 for wid in list(self.actors):
@@ -206,14 +211,11 @@ class RayExecutor(LocalExecutor):
                         self.dispatch(wid)
                 if not self.inflight and not self.pending:
                     break
-                if self.inflight:
-                    ready, _ = ray.wait(list(self.inflight), num_returns=1, timeout=1.0)
+                if self.inflight:  # until a row (or a loss) comes back, or a second
+                    ray.wait(list(self.inflight), num_returns=1, timeout=1.0)
                 else:  # every worker lost, replacements starting
-                    ready = []
                     time.sleep(0.5)
-                for gen in ready:
-                    if gen in self.inflight:
-                        remaining -= self.collect(gen, mine)
+                remaining -= self.drain(mine)
                 remaining -= self.watchdog(mine)
                 self.check_pending(mine)
                 if remaining and not self.actors and not self.pending:
@@ -338,15 +340,20 @@ class RayExecutor(LocalExecutor):
                 return
         batch = self.take_batch(self._state[wid])
         if batch:
-            # backpressure 1: the actor goes on only once the driver holds its last row, so an
-            # actor that dies right after an episode ends cannot take that row with it
-            gen = self.actors[wid].run_batch.options(
-                num_returns="streaming", _generator_backpressure_num_objects=1).remote(
-                [(s.to_dict(), self.attempts[s.episode_key]) for s in batch])
+            try:
+                # backpressure 1: the actor goes on only once the driver holds its last row, so
+                # an actor that dies right after an episode ends cannot take that row with it
+                gen = self.actors[wid].run_batch.options(
+                    num_returns="streaming", _generator_backpressure_num_objects=1).remote(
+                    [(s.to_dict(), self.attempts[s.episode_key]) for s in batch])
+            except Exception as e:  # a handle Ray already knows is dead
+                self.requeue(wid, batch, f"worker: Ray actor died ({type(e).__name__})")
+                return
             now = time.time()
-            # left: the episodes still running; the watchdog restarts as each row comes in
+            # left: the episodes still running; the watchdog restarts as each row comes in;
+            # begun: the actor has said it began the batch (before that, nothing of it ran)
             self.inflight[gen] = {"wid": wid, "left": {s.episode_key: s for s in batch},
-                                  "started": now, "since": now}
+                                  "started": now, "since": now, "begun": False}
 
     def next_spec(self, w):  # LocalExecutor.next_spec looks at self.workers for busy scenes
         self.workers = {i: st for i, st in self._state.items() if st is not w}
@@ -364,8 +371,14 @@ class RayExecutor(LocalExecutor):
                              "worker: Ray actor returned early", mine)
         except Exception as e:  # the actor died (segfault, OOM, node loss)
             del self.inflight[gen]
-            return self.lost(wid, list(left.values()), st["started"],
-                             f"worker: Ray actor died ({type(e).__name__})", mine)
+            reason = f"worker: Ray actor died ({type(e).__name__})"
+            if not st["begun"]:  # dead before it began this batch (died idle): nothing ran
+                return self.requeue(wid, list(left.values()), reason)
+            return self.lost(wid, list(left.values()), st["started"], reason, mine)
+        if "batch_started" in item:  # as the local worker's "start": its watchdog starts now
+            st["begun"], st["since"] = True, time.time()
+            self.ran.add(wid)
+            return 0
         if "run_stopped" in item:
             del self.inflight[gen]
             self.ray.kill(self.actors.pop(wid))
@@ -402,15 +415,60 @@ class RayExecutor(LocalExecutor):
                                  mine)
         return settled
 
-    def watchdog(self, mine) -> int:
+    def drain(self, mine) -> int:
+        """Take every row (or loss) already back from any actor, not one per pass: a row that
+        came back in time is never left waiting while the watchdog times its batch out."""
         settled = 0
-        for gen, st in list(self.inflight.items()):
-            n = len(st["left"])
-            if time.time() - st["since"] > self.deadline(n):
-                del self.inflight[gen]
-                settled += self.lost(st["wid"], list(st["left"].values()), st["started"],
-                                     self.timeout_reason(n), mine)
+        while self.inflight:
+            ready, _ = self.ray.wait(list(self.inflight), num_returns=len(self.inflight),
+                                     timeout=0, fetch_local=False)
+            if not ready:
+                return settled
+            for gen in ready:
+                if gen in self.inflight:
+                    settled += self.collect(gen, mine)
         return settled
+
+    def watchdog(self, mine) -> int:
+        def late():
+            return [(gen, st) for gen, st in self.inflight.items()
+                    if time.time() - st["since"] > self.deadline(len(st["left"]))]
+
+        if not late():
+            return 0
+        # what came back before the deadline counts (the local executor drains a hung
+        # worker's pipe too): only a batch whose row has not arrived is timed out
+        settled = self.drain(mine)
+        for gen, st in late():
+            del self.inflight[gen]
+            n = len(st["left"])
+            if not st["begun"]:  # never began the batch (unreachable since it was handed it)
+                settled += self.requeue(st["wid"], list(st["left"].values()),
+                                        f"worker: Ray actor did not begin its batch within "
+                                        f"{self.deadline(n):g} s")
+                continue
+            settled += self.lost(st["wid"], list(st["left"].values()), st["started"],
+                                 self.timeout_reason(n), mine)
+        return settled
+
+    def requeue(self, wid, batch, reason) -> int:
+        """Env actor ``wid`` was dead (or unreachable) before it began ``batch``: as a dead idle
+        worker on the local executor, it costs no row and no attempt; the batch goes back to
+        the front of the queue and the actor is replaced. A replacement that dies so before it
+        ever began a batch is given up, as one that cannot start: an actor that dies at every
+        start cannot loop, the run stops with one line once no worker is left. Returns 0."""
+        for s in reversed(batch):  # one scene; back in its order, ahead of the rest
+            self.attempts[s.episode_key] -= 1
+            self.groups.setdefault(s.scene, collections.deque()).appendleft(s)
+            self.groups.move_to_end(s.scene, last=False)
+        if wid in self.ran or wid < self.n_initial:
+            return self.lost(wid, [], time.time(), reason, None)
+        self.ray.kill(self.actors.pop(wid))
+        self._state.pop(wid, None)
+        self.last_loss = f"replacement worker {wid}: {reason} before it began an episode"
+        print(f"warning: gave up replacing a Ray worker: worker {wid} ({reason}) before it "
+              f"began an episode; going on with {len(self.actors)} workers", file=sys.stderr)
+        return 0
 
     def lost(self, wid, batch, t0, reason, mine) -> int:
         self.ray.kill(self.actors.pop(wid))

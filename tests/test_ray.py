@@ -301,3 +301,132 @@ def test_fingerprint_mismatch_is_refused():
         check_fingerprint(mine, {**mine, "mujoco": "3.1.0"})
     with pytest.raises(BenchError, match="renderer"):
         check_fingerprint(mine, {**mine, "renderer": "osmesa" if mine["renderer"] != "osmesa" else "egl"})
+
+
+def hooked_main(hook: str, argv: list) -> int:
+    """`bench` with one fault put into the Ray driver, where no policy can place it (the tests
+    below run it as a subprocess, like run_bench: python -c ... HOOK ARGS...). Everything else
+    is the real CLI, executor, actors and simulator.
+
+    - ``stall_first_row``: the driver is held up writing the first row (a slow shared
+      filesystem) until the other batch's row is back and that batch's deadline has passed;
+    - ``kill_idle_actor``: an env actor's process is killed (SIGKILL, as by the OOM killer)
+      while it waits, idle, for its second batch;
+    - ``kill_every_actor``: every env actor's process is killed before its first batch."""
+    import signal
+    import time
+
+    from bench import cli
+    from bench.ray_executor import RayExecutor
+
+    if hook == "stall_first_row":
+        record, once = RayExecutor.record, []
+
+        def stalled(self, spec, row):
+            if not once:
+                once.append(spec.episode_key)
+                t0 = time.time()
+                while time.time() - t0 < 120 and not all(
+                        self.ray.wait([g], timeout=0, fetch_local=False)[0]
+                        and time.time() - st["since"] > self.deadline(len(st["left"])) + 0.5
+                        for g, st in list(self.inflight.items())):
+                    time.sleep(0.1)
+            return record(self, spec, row)
+
+        RayExecutor.record = stalled
+    elif hook in ("kill_idle_actor", "kill_every_actor"):
+        dispatch, ran, killed = RayExecutor.dispatch, set(), []
+
+        def killing(self, wid):
+            if any(self.groups.values()) and (
+                    hook == "kill_every_actor" or (wid in ran and not killed)):
+                actor = self.actors[wid]
+                pid = self.ray.get(actor.__ray_call__.remote(lambda _self: os.getpid()))
+                os.kill(pid, signal.SIGKILL)
+                t0 = time.time()
+                while time.time() - t0 < 30:  # gone before the driver hands it anything
+                    try:
+                        os.kill(pid, 0)
+                    except ProcessLookupError:
+                        break
+                    time.sleep(0.1)
+                time.sleep(1)
+                killed.append(wid)
+                print(f"test: killed Ray worker {wid} (pid {pid}) while idle", file=sys.stderr)
+            before = set(self.inflight)
+            dispatch(self, wid)
+            if set(self.inflight) - before:
+                ran.add(wid)
+
+        RayExecutor.dispatch = killing
+    else:
+        raise ValueError(hook)
+    return cli.main(argv)
+
+
+def csv_rows(path) -> list:
+    """The rows of a CSV the run writes once it has one: none where it is not there."""
+    return list(csv.DictReader(open(path))) if Path(path).exists() else []
+
+
+def run_hooked(hook: str, *args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    from tests.helpers import ROOT
+
+    cmd = [sys.executable, "-c", "import sys; from tests.test_ray import hooked_main; "
+           "sys.exit(hooked_main(sys.argv[1], sys.argv[2:]))", hook, *args]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=ROOT,
+                          env=dict(os.environ))
+
+
+def test_a_row_already_back_is_read_before_the_watchdog_times_its_batch_out(tmp_path,
+                                                                           ray_cluster):
+    """Two actors' rows are back in the same pass of the driver's loop, and the driver, held up
+    writing the first (a slow disk), only gets to the second after that batch's deadline. The
+    row that came back in time is read and published; it must not be thrown away for a
+    "timeout" row (under --retries 0, the final one) as the local executor would not."""
+    out = tmp_path / "r"
+    timeout = 20
+    p = run_hooked("stall_first_row", "run", "--policy", "random", "--suite", "libero_goal",
+                   "--tasks", "2", "--episodes-per-task", "2", *FAST, "--out", str(out),
+                   "--executor", "ray", "--ray-address", ray_cluster, "--workers", "2",
+                   "--retries", "0", "--episode-timeout", str(timeout))
+    assert p.returncode == 0, p.stderr
+    rs = rows(out)
+    assert sorted(r["init_state"] for r in rs) == ["0", "1"]
+    assert all(r["status"] == "ok" and r["attempt"] == "1" for r in rs), rs
+    assert {r["worker"] for r in rs} == {"0", "1"}  # one episode each, in the same pass
+    # both came back in time: the second's batch ran well within its deadline
+    assert all(float(r["wall_s"]) < timeout / 2 for r in rs), [r["wall_s"] for r in rs]
+    assert "timeout" not in p.stderr and "replacing Ray worker" not in p.stderr, p.stderr
+    assert not csv_rows(out / "attempts.csv")
+
+
+def test_an_actor_that_died_idle_costs_no_attempt(tmp_path, ray_cluster):
+    """An env actor dies while idle, between its batches; the driver learns it only when it
+    hands that actor the next batch. Nothing of that batch ran: it goes to the replacement
+    with no row and no attempt used, as a dead idle worker costs nothing on the local
+    executor. And an actor that dies before every first batch cannot loop: the replacement
+    that never ran anything is given up, and the run stops with one line, no row written."""
+    common = ["run", "--policy", "random", "--suite", "libero_goal", "--tasks", "2", *FAST,
+              "--executor", "ray", "--ray-address", ray_cluster, "--workers", "1",
+              "--retries", "0", "--episodes-per-task", "2"]
+    out = tmp_path / "idle"
+    p = run_hooked("kill_idle_actor", *common, "--out", str(out))
+    assert p.returncode == 0, p.stderr
+    assert "test: killed Ray worker 0" in p.stderr, p.stderr
+    assert "warning: replacing Ray worker 0 with 1: worker: Ray actor died" in p.stderr
+    rs = rows(out)
+    assert sorted(r["init_state"] for r in rs) == ["0", "1"]
+    assert all(r["status"] == "ok" and r["attempt"] == "1" for r in rs), rs
+    assert [r["worker"] for r in sorted(rs, key=lambda r: r["init_state"])] == ["0", "1"]
+    assert not csv_rows(out / "attempts.csv")
+
+    out = tmp_path / "every"
+    p = run_hooked("kill_every_actor", *common, "--out", str(out))
+    err = [ln for ln in p.stderr.splitlines() if ln.startswith("error:")]
+    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
+    assert len(err) == 1 and "every Ray env worker was lost" in err[0], err
+    assert "2 episodes were not run" in err[0] and "rerun the same command" in err[0]
+    assert "before it began an episode" in err[0], err
+    assert "warning: gave up replacing a Ray worker: worker 1 " in p.stderr, p.stderr
+    assert not out.exists()  # no row of any kind: the run dir it made is removed
