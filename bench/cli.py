@@ -101,13 +101,18 @@ def policy_config(pcls, name: str, policy_args: list[str], flags: dict) -> dict:
         if flag in conf:
             raise BenchError(f"--{flag} and --policy-arg {flag}= both set {flag}; give one")
         conf[flag], where[flag] = v, f"--{flag}"
-    try:
-        params = inspect.signature(pcls).parameters
-    except (TypeError, ValueError):  # no signature to read: the constructor has the last word
-        return conf
-    if any(p.kind is p.VAR_KEYWORD for p in params.values()):
-        return conf
-    takes = [k for k, p in params.items() if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
+    keys = getattr(pcls, "config_keys", lambda: None)()
+    if keys is not None:
+        takes = sorted(keys)
+    else:
+        try:
+            params = inspect.signature(pcls).parameters
+        except (TypeError, ValueError):  # no signature to read: the constructor has the last word
+            return conf
+        if any(p.kind is p.VAR_KEYWORD for p in params.values()):
+            return conf
+        takes = [k for k, p in params.items()
+                 if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
     bad = [k for k in conf if k not in takes]
     if bad:
         what = where[bad[0]] if where[bad[0]].startswith("--") else f"--policy-arg {bad[0]}"
@@ -230,11 +235,16 @@ def liberoplus_extra(a, suite: str | None = None) -> dict:
         from bench.liberoplus import PLUS_SUITES
         from bench.suites import canonical_suite
 
+        from bench.suites import LIBERO_SUITES
+
         names = [canonical_suite(x.strip()) for x in out["task_suites"].split(",") if x.strip()]
-        bad = [x for x in names if x not in PLUS_SUITES]
+        # libero_plus perturbs its four suites; the sweep runs its levels on any LIBERO suite
+        allowed = PLUS_SUITES if suite == "libero_plus" else LIBERO_SUITES
+        bad = [x for x in names if x not in allowed]
         if bad:
-            raise BenchError(f"--task-suites: {', '.join(bad)} is not a LIBERO-Plus suite; "
-                             f"choose from {', '.join(PLUS_SUITES)}")
+            raise BenchError(f"--task-suites: {', '.join(bad)} is not a "
+                             f"{'LIBERO-Plus' if suite == 'libero_plus' else 'LIBERO'} suite; "
+                             f"choose from {', '.join(allowed)}")
         if suite == "libero_plus":
             out["task_suites"] = ",".join(names)
     for k in ("dimensions", "task_suites"):

@@ -388,7 +388,7 @@ def assets_fingerprint(assets_dir: str) -> str | None:
             st = os.stat(f)
             key = [st.st_size, st.st_mtime_ns, st.st_ino]
             m = memo.get(f)
-            if not (isinstance(m, list) and m[:3] == key):
+            if not (isinstance(m, list) and len(m) == 4 and m[:3] == key):
                 with open(f, "rb") as fh:
                     m = key + [hashlib.file_digest(fh, "sha256").hexdigest()]
                 # a file written in the last seconds may be written again within the clock's
@@ -400,8 +400,11 @@ def assets_fingerprint(assets_dir: str) -> str | None:
                              f"{WHAT_DIR_IS}") from None
         lines.append(f"{os.path.relpath(f, assets)}\t{m[3]}\n")
     if changed:
-        memo_path.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write(memo_path, json.dumps(memo, sort_keys=True))
+        try:  # only a memo: a cache that cannot be written costs the next start a re-read
+            memo_path.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write(memo_path, json.dumps(memo, sort_keys=True))
+        except OSError:
+            pass
     return hashlib.sha256("".join(lines).encode()).hexdigest()
 
 

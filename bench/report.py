@@ -247,7 +247,7 @@ def load_runs(paths) -> list[Run]:
 
     def unreadable(e: OSError):
         raise BenchError(f"{e.filename} cannot be read ({e.strerror}); give this user read access "
-                         "or leave it out of the report")
+                         "or leave it out of the report (pass the run dirs themselves)")
     for p in map(Path, paths):
         try:
             p.stat()

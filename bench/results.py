@@ -273,7 +273,9 @@ class RunDir:
         if self.path.exists() and not self.path.is_dir():
             raise BenchError(f"--out {self.path} exists and is not a directory; choose another path")
         if self.path.is_dir() and not (self.path / MANIFEST).exists():
-            self._refuse_foreign()  # before the locks: a dir that is someone's is never written
+            # before the locks: a dir that is someone's is never written into (what a sibling
+            # shard starting now may write meanwhile is ours; the check under the lock is whole)
+            self._refuse_foreign(before_lock=True)
         try:
             self.created = not self.path.exists()
             self.path.mkdir(parents=True, exist_ok=True)
@@ -319,8 +321,10 @@ class RunDir:
         for p in (self.csv_path, self.errors_path):  # rows are appended in COLUMNS' order
             if p.is_file() and p.stat().st_size:
                 with open(p, newline="", encoding="utf-8", errors="replace") as f:
-                    first = f.readline().rstrip("\r\n")
-                if first != header:
+                    first = f.readline()
+                if not first.endswith("\n"):  # a torn header (the first write cut short):
+                    continue                   # no row in it; moved aside below
+                if first.rstrip("\r\n") != header:
                     raise BenchError(f"{p} has other columns than this version writes (another "
                                      "version of the harness wrote it); resume with that "
                                      "version, or pass a new --out")
@@ -416,17 +420,20 @@ class RunDir:
             self._refuse_foreign()
             self._write_manifest(config, manifest_extra)
 
-    def _refuse_foreign(self) -> None:
+    def _refuse_foreign(self, before_lock: bool = False) -> None:
         """A dir with no manifest is this harness's only if it holds nothing but what a start
         leaves before its manifest (locks, a temp file of a start killed mid-write); anything
         else is someone's, never written into."""
-        if any(self.path.glob("episodes*.csv")):
+        if not before_lock and any(self.path.glob("episodes*.csv")):
             raise BenchError(f"{self.path} has episode rows but no manifest.json; it is not a run "
                              "dir of this harness: choose another --out")
         ours = (".lock", ".manifest.lock", f".{POLICY}.tmp", f".{MANIFEST}.tmp")
         foreign = sorted(p.name for p in self.path.iterdir()
                          if not p.name.startswith(ours)
                          and not (p.name.startswith("attempts") and p.suffix == ".csv"))
+        if before_lock:  # only what no start of this run can have written is a reason yet
+            if all(n.startswith((MANIFEST, POLICY, "episodes", "videos")) for n in foreign):
+                return
         if foreign:
             more = ", ..." if len(foreign) > 3 else ""
             raise BenchError(f"--out {self.path} already holds files that are not a run "

@@ -65,23 +65,32 @@ class Recorder:
                 self._writer.release()
             if self.lost:
                 return self.lost
-            size = self.tmp.stat().st_size
-            if size == 0:
-                self.lost = f"{self.tmp.name} is empty after {self.frames} frames (disk full?)"
+            import cv2
+
+            # the encoder drops a write it cannot make (a full disk) without a word: the file
+            # must hold every frame it was given, read back from its index
+            cap = cv2.VideoCapture(str(self.tmp))
+            n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) if cap.isOpened() else 0
+            cap.release()
+            if n != self.frames:
+                self.lost = (f"{self.tmp.name} holds {n} of its {self.frames} frames (disk "
+                             "full?)")
                 return self.lost
             with open(self.tmp, "rb+") as f:  # on disk before the name says it is done
                 os.fsync(f.fileno())
-            final = self.dir / f"{self.stem}_{'success' if success else 'failure'}.mp4"
-            other = self.dir / f"{self.stem}_{'failure' if success else 'success'}.mp4"
-            os.replace(self.tmp, final)
-            # a run killed after an earlier attempt's rename but before its row: that attempt's
-            # video of the other outcome must not stay beside this one
-            other.unlink(missing_ok=True)
+            os.replace(self.tmp, self.dir / f"{self.stem}_{'success' if success else 'failure'}.mp4")
             return None
         except OSError as e:
             self.lost = f"{type(e).__name__}: {e}"
             return self.lost
         finally:
+            # a run killed after an earlier attempt's rename but before its row: that attempt's
+            # video of the other outcome must not stay beside this row, saved or lost
+            try:
+                (self.dir / f"{self.stem}_{'failure' if success else 'success'}.mp4").unlink(
+                    missing_ok=True)
+            except OSError:
+                pass
             if self.lost:
                 self._discard()
 

@@ -47,6 +47,13 @@ class Policy:
     def __init__(self, **config: Any):
         self.config = dict(config)
 
+    @classmethod
+    def config_keys(cls) -> frozenset | None:
+        """The --policy-arg keys this policy takes, for a check before any worker starts; None:
+        read them from the constructor's signature (a constructor with ``**config`` then has
+        the last word, in the worker)."""
+        return None
+
     def reset(self, episode: EpisodeInfo) -> None:
         """Called before each episode."""
 

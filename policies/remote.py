@@ -109,6 +109,13 @@ class RemotePolicy(Policy):
 
     name = "remote"
 
+    @classmethod
+    def config_keys(cls) -> frozenset:
+        import inspect
+
+        return frozenset(k for k, p in inspect.signature(cls).parameters.items()
+                         if p.kind is p.POSITIONAL_OR_KEYWORD)
+
     def __init__(self, url: str = "", api_key: str | None = None,
                  image_key: str = DEFAULT_KEYS["image_key"],
                  wrist_key: str = DEFAULT_KEYS["wrist_key"],

@@ -306,6 +306,10 @@ class WamPolicy(Policy):
     #: True for the joint (video-rollout) path, which passes ``num_video_frames``
     joint: ClassVar[bool] = False
 
+    @classmethod
+    def config_keys(cls) -> frozenset:
+        return frozenset(f.name for f in dataclasses.fields(WamConfig))
+
     def __init__(self, **config: Any):
         self.cfg = WamConfig.from_kwargs(config)
         self.given = frozenset(config)  # the args the user set (they win over upstream's config)

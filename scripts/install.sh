@@ -18,12 +18,15 @@ else
   PY=${PYTHON:-$(command -v python3.11 || command -v python3 || echo python3)}
   v=$(pyver "$PY")
   [ "$v" = 3.11 ] || { echo "error: $PY is Python $v; the harness needs 3.11 (its simulator wheels are pinned): install it, or set PYTHON=/path/to/python3.11" >&2; exit 1; }
-  "$PY" -m venv "$VENV"
+  # a venv made without pip (Debian's python3 lacks ensurepip) is removed, not left to fail later
+  "$PY" -m venv "$VENV" && "$VENV/bin/python" -m pip --version >/dev/null 2>&1 || {
+    rm -rf "$VENV"
+    echo "error: $PY -m venv cannot make a venv with pip; install the venv module (Debian: apt-get install python3.11-venv) and run this again" >&2; exit 1; }
 fi
 # Headless OpenGL for MuJoCo (EGL on Mesa, OSMesa as the fallback): the Debian packages that are
 # missing are installed when this runs as root with apt-get, else named so you can install them.
 need=()
-libs=$(ldconfig -p 2>/dev/null || true)
+libs=$(PATH="$PATH:/sbin:/usr/sbin" ldconfig -p 2>/dev/null || true)  # /sbin: not on a user's PATH
 grep -q 'libEGL.so.1' <<<"$libs" || need+=(libegl1)
 ls /usr/lib/*/dri/swrast_dri.so /usr/lib/*/dri/kms_swrast_dri.so >/dev/null 2>&1 || need+=(libgl1-mesa-dri)
 if [ ${#need[@]} -gt 0 ] && ! grep -q 'libOSMesa.so' <<<"$libs"; then need+=(libosmesa6); fi

@@ -76,7 +76,7 @@ def test_other_config_in_same_dir_is_refused(tmp_path):
     p = run_bench(*base[:-len(FAST)], "--image-size", "64", "--max-steps", "7", "--wait-steps",
                   "2", "--quiet")
     assert p.returncode == 2 and "different config" in p.stderr and "max_steps" in p.stderr
-    assert "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) == 2  # run dir + error
+    assert "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) == 1  # the error
     assert (out / "episodes.csv").read_bytes() == before
 
 
@@ -103,7 +103,7 @@ def test_kill_9_then_resume_completes_exactly_the_missing(tmp_path):
     (["--policy", "randm"], "Unknown policy 'randm'. Did you mean 'random'?"),
     (["--suite", "libero_spatail"], "is not a suite (did you mean libero_spatial?)"),
     (["--suite", "libero_plsu", "--dimensions", "camera"], "did you mean libero_plus?"),
-    (["--suite", "libero_plus_sweep", "--task-suites", "foo"],
+    (["--suite", "libero_plus", "--task-suites", "foo"],
      "--task-suites: foo is not a LIBERO-Plus suite"),
     (["--tasks", "0-100000000"], "--tasks names more than 100,000 values"),
     (["--retries", "-1"], "--retries must be >= 0, got -1"),
@@ -111,6 +111,11 @@ def test_kill_9_then_resume_completes_exactly_the_missing(tmp_path):
      "--policy-arg wait_steps='abc': must be a whole number >= 0"),
     (["--policy", "fastwam", "--policy-arg", "replan_steps=2.5"], "whole number >= 1"),
     (["--device", "cuda"], "--device: policy 'random' takes no 'device'; it takes scale, chunk"),
+    (["--policy", "fastwam", "--policy-arg", "horizn=16"],
+     "--policy-arg horizn: policy 'fastwam' takes no 'horizn'; it takes"),
+    (["--policy", "remote", "--policy-arg", "urll=ws://x:1"], "policy 'remote' takes no 'urll'"),
+    (["--suite", "libero_plus_sweep", "--task-suites", "libero_91"],
+     "--task-suites: libero_91 is not a LIBERO suite; choose from libero_spatial"),
     (["--tasks", "12"], "out of range"),
     (["--episodes-per-task", "60"], "1..50"),
     (["--seeds", "0"], "--seeds"),

@@ -188,3 +188,27 @@ def test_the_recorder_never_raises_and_says_what_it_lost(tmp_path):
     r = Recorder(tmp_path / "f" / "v", s)  # a folder under a file: lost from the start
     r.add(frame)
     assert r.close(False).startswith("cannot create")
+    r = Recorder(tmp_path / "v", s)  # frames the file does not hold (the encoder dropped them)
+    r.add(frame)
+    r.frames += 2
+    assert r.close(False) == f"{r.stem}.mp4 holds 1 of its 3 frames (disk full?)"
+    # lost or saved, an earlier attempt's video of the other outcome does not stay
+    assert list((tmp_path / "v").rglob("*.mp4")) == []
+
+
+class CountingRecorder:
+    def __init__(self):
+        self.frames = 0
+
+    def add(self, images):
+        self.frames += 1
+
+
+@pytest.mark.parametrize("wait", [0, 3])
+def test_the_video_has_a_frame_per_step_and_the_first_the_policy_saw(wait):
+    """One frame after every step (the wait steps' too); with no wait steps the reset frame,
+    which is the first image the policy reads, comes first."""
+    rec = CountingRecorder()
+    out = run_episode(FakeEnv(), CountingPolicy(), spec(wait_steps=wait, max_steps=7),
+                      init_state=None, recorder=rec)
+    assert out["steps"] == 7 and rec.frames == 7 + (wait if wait else 1)

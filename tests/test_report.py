@@ -815,7 +815,8 @@ def test_a_folder_or_manifest_it_cannot_read_is_an_error_not_left_out(tmp_path):
             assert p.returncode == 2 and p.stdout == "", (target, p.stdout, p.stderr)
             assert p.stderr.strip() == f"error: {what} cannot be read (Permission denied); " + (
                 "give this user read access or leave " +
-                ("the run dir out" if what.name == "manifest.json" else "it out of the report"))
+                ("the run dir out" if what.name == "manifest.json" else
+                 "it out of the report (pass the run dirs themselves)"))
     finally:
         b.chmod(0o755)
         (c / "manifest.json").chmod(0o644)

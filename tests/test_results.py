@@ -113,6 +113,23 @@ def test_someones_dir_gets_no_lock_and_a_killed_first_write_does_not_block(tmp_p
     assert (e / "manifest.json").is_file()
 
 
+def test_a_header_cut_short_is_repaired_not_read_as_another_version(tmp_path):
+    """The first start's header write cut short (a full disk): no row is in the file, so the
+    next start moves the fragment aside and writes the header, instead of refusing the dir as
+    another version's."""
+    rd = RunDir(tmp_path / "r")
+    rd.open({"a": 1}, {})
+    rd.close()
+    p = tmp_path / "r" / "episodes.csv"
+    p.write_text(",".join(COLUMNS)[:17])
+    rd = RunDir(tmp_path / "r")
+    assert rd.open({"a": 1}, {}) == {}
+    rd.append(make_row(0))
+    rd.close()
+    assert [r["episode_key"] for r in read_rows(p)] == ["key0"]
+    assert (tmp_path / "r" / "episodes.csv.torn").read_text().strip() == ",".join(COLUMNS)[:17]
+
+
 def test_a_seed_of_unicode_digits_is_a_corrupt_row(tmp_path):
     rd = RunDir(tmp_path / "r")
     rd.open({"a": 1}, {})
