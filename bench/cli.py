@@ -118,6 +118,10 @@ def policy_config(pcls, name: str, policy_args: list[str], flags: dict) -> dict:
         what = where[bad[0]] if where[bad[0]].startswith("--") else f"--policy-arg {bad[0]}"
         raise BenchError(f"{what}: policy {name!r} takes no {bad[0]!r}; it takes "
                          + (", ".join(takes) if takes else "no arguments"))
+    try:  # values, as far as the class can tell without loading anything
+        getattr(pcls, "check_config", lambda c: None)(conf)
+    except (TypeError, ValueError) as e:
+        raise BenchError(f"Bad config for policy {name!r}: {e}") from None
     return conf
 
 

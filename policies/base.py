@@ -54,6 +54,11 @@ class Policy:
         the last word, in the worker)."""
         return None
 
+    @classmethod
+    def check_config(cls, config: dict) -> None:
+        """Refuse bad values (ValueError) before any worker starts: cheap checks only, nothing
+        loaded; the constructor, in the worker, has the last word."""
+
     def reset(self, episode: EpisodeInfo) -> None:
         """Called before each episode."""
 

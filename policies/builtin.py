@@ -11,6 +11,11 @@ from policies.base import EpisodeInfo, Policy
 NOOP = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float64)
 
 
+def _check_chunk(chunk) -> None:
+    if int(chunk) < 1:
+        raise ValueError(f"chunk must be >= 1, got {chunk}")
+
+
 class NoopPolicy(Policy):
     """Holds still with the gripper open (the no-op action)."""
 
@@ -19,9 +24,12 @@ class NoopPolicy(Policy):
 
     def __init__(self, chunk: int = 5):
         super().__init__(chunk=int(chunk))
-        if int(chunk) < 1:
-            raise ValueError(f"chunk must be >= 1, got {chunk}")
+        self.check_config({"chunk": chunk})
         self.chunk = int(chunk)
+
+    @classmethod
+    def check_config(cls, config: dict) -> None:
+        _check_chunk(config.get("chunk", 5))
 
     def act(self, obs):
         return np.tile(NOOP, (self.chunk, 1))
@@ -34,12 +42,16 @@ class RandomPolicy(Policy):
 
     def __init__(self, scale: float = 1.0, chunk: int = 5, seed_offset: int = 0):
         super().__init__(scale=float(scale), chunk=int(chunk), seed_offset=int(seed_offset))
-        if not 0 < float(scale) <= 1:
-            raise ValueError(f"scale must be in (0, 1], got {scale}")
-        if int(chunk) < 1:
-            raise ValueError(f"chunk must be >= 1, got {chunk}")
+        RandomPolicy.check_config({"scale": scale, "chunk": chunk})
         self.scale, self.chunk, self.seed_offset = float(scale), int(chunk), int(seed_offset)
         self._rng = np.random.default_rng(0)
+
+    @classmethod
+    def check_config(cls, config: dict) -> None:
+        scale = config.get("scale", 1.0)
+        if not 0 < float(scale) <= 1:
+            raise ValueError(f"scale must be in (0, 1], got {scale}")
+        _check_chunk(config.get("chunk", 5))
 
     def reset(self, episode: EpisodeInfo) -> None:
         # the suite too (task 3 of libero_goal and of libero_10 are different tasks); a

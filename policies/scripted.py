@@ -135,12 +135,16 @@ class ScriptedPolicy(Policy):
     needs_images = False
     image_size = 64
 
+    @classmethod
+    def check_config(cls, config: dict) -> None:
+        if int(config.get("chunk", 5)) < 1:
+            raise ValueError(f"chunk must be >= 1, got {config.get('chunk')}")
+
     def __init__(self, chunk: int = 5, gain: float = 0.8, hover: float = 0.08,
                  clearance: float = 0.06, tol: float = 0.008):
         super().__init__(chunk=int(chunk), gain=float(gain), hover=float(hover),
                          clearance=float(clearance), tol=float(tol))
-        if int(chunk) < 1:
-            raise ValueError(f"chunk must be >= 1, got {chunk}")
+        self.check_config({"chunk": chunk})
         self.chunk, self.gain = int(chunk), float(gain)
         self.hover, self.clearance, self.tol = float(hover), float(clearance), float(tol)
         self.reset(None)

@@ -192,3 +192,10 @@ class SeesGpusPolicy(RandomPolicy):
     def __init__(self, **config):
         super().__init__(**config)
         self.config["seen_cuda_visible_devices"] = os.environ.get("CUDA_VISIBLE_DEVICES")
+
+
+class UnloadablePolicy(RandomPolicy):
+    """Its values pass every check before the run; loading it (in the worker) fails."""
+
+    def __init__(self, **config):
+        raise ValueError("injected: the checkpoint cannot be loaded")

@@ -146,6 +146,8 @@ def test_kill_9_then_resume_completes_exactly_the_missing(tmp_path):
     (["--seeds", "3", "--seed-list", "7"], "not both"),
     (["--policy", "json:JSONDecoder"], "is not a policy"),
     (["--policy", ".x:Y"], "Cannot load policy '.x:Y'"),
+    (["--policy-arg", "scale=5"], "Bad config for policy 'random': scale must be in (0, 1], got 5"),
+    (["--policy-arg", "chunk=0"], "Bad config for policy 'random': chunk must be >= 1, got 0"),
     (["--policy-arg", "sclae=0.5"], "--policy-arg sclae: policy 'random' takes no 'sclae'; it "
                                     "takes scale, chunk, seed_offset"),
 ])

@@ -225,12 +225,13 @@ def test_a_replacement_that_cannot_start_leaves_the_sweep_to_the_others(tmp_path
 
 def test_a_worker_that_cannot_start_is_one_line(tmp_path, ray_cluster):
     out = tmp_path / "r"
-    p = run_bench("run", "--policy", "random", "--policy-arg", "scale=5", "--suite",
+    p = run_bench("run", "--policy", "tests.faulty:UnloadablePolicy", "--suite",
                   "libero_goal", "--tasks", "2", "--episodes-per-task", "1", *FAST, "--out",
                   str(out), "--executor", "ray", "--ray-address", ray_cluster, timeout=600)
     err = [ln for ln in p.stderr.splitlines() if ln.startswith("error:")]
     assert p.returncode == 2 and "Traceback" not in p.stderr and not out.exists()
-    assert err == ["error: Bad config for policy 'random': scale must be in (0, 1], got 5"]
+    assert err == ["error: Bad config for policy 'tests.faulty:UnloadablePolicy': injected: the "
+                   "checkpoint cannot be loaded"]
 
 
 def test_a_client_without_the_clusters_token_is_one_line(tmp_path, ray_cluster, monkeypatch):
