@@ -15,6 +15,13 @@ SHARED = ROOT.parent / "shared"
 FAST = ["--image-size", "64", "--max-steps", "6", "--wait-steps", "2", "--quiet"]
 
 
+def as_unprivileged(cmd: list[str]) -> list[str]:
+    """root reads and writes mode-000/555 files anyway: drop the capabilities that let it
+    (util-linux setpriv), so a permission test means the same as root and as a user."""
+    return (["setpriv", "--bounding-set=-dac_override,-dac_read_search"] if os.geteuid() == 0
+            else []) + cmd
+
+
 def bench_cmd(*args: str) -> list[str]:
     return [sys.executable, "-m", "bench.cli", *args]
 

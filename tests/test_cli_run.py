@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from bench.results import COLUMNS
-from tests.helpers import FAST, ROOT, bench_cmd, rows, run_bench, wait_for_rows
+from tests.helpers import FAST, ROOT, as_unprivileged, bench_cmd, rows, run_bench, wait_for_rows
 
 pytestmark = pytest.mark.sim
 REQUIRED = ("episode_key, policy, suite, task_suite, task_id, task_name, instruction, dimension, "
@@ -292,8 +292,7 @@ def test_a_video_that_cannot_be_written_flags_the_row_and_keeps_its_outcome(tmp_
     run_bench(*cmd, "--shard", "0/2", check=True)
     (out / "videos" / ".partial").chmod(0o555)
     try:
-        p = subprocess.run((["setpriv", "--bounding-set=-dac_override,-dac_read_search"]
-                            if os.geteuid() == 0 else []) + bench_cmd(*cmd, "--shard", "1/2"),
+        p = subprocess.run(as_unprivileged(bench_cmd(*cmd, "--shard", "1/2")),
                            capture_output=True, text=True, timeout=300, cwd=ROOT)
     finally:
         (out / "videos" / ".partial").chmod(0o755)

@@ -788,19 +788,12 @@ def test_a_full_suite_has_no_subset_mark_and_one_init_state_short_has(tmp_path):
     assert "| p | - | - | 80.16\u00a7 | - | 80.16*\u00a7 |" in md
 
 
-def _as_unprivileged(cmd: list[str]) -> list[str]:
-    """root reads mode-000 files anyway: drop the capabilities that let it (util-linux setpriv)."""
-    import os
-    return (["setpriv", "--bounding-set=-dac_override,-dac_read_search"] if os.geteuid() == 0
-            else []) + cmd
-
-
 def test_a_folder_or_manifest_it_cannot_read_is_an_error_not_left_out(tmp_path):
     """`bench report results/` over a run dir it cannot read must not print a table of the
     others as if that were all the rows."""
     import subprocess
 
-    from tests.helpers import bench_cmd
+    from tests.helpers import as_unprivileged, bench_cmd
 
     write(tmp_path / "all", [row("p", "libero_goal", 42, 1)], name="a")
     b = write(tmp_path / "all", [row("p", "libero_goal", 42, 0)], name="b")
@@ -810,7 +803,7 @@ def test_a_folder_or_manifest_it_cannot_read_is_an_error_not_left_out(tmp_path):
         (c / "manifest.json").chmod(0)
         for target, what in [(tmp_path / "all", b), (b, b), (b / "episodes.csv", b / "episodes.csv"),
                              (c, c / "manifest.json")]:
-            p = subprocess.run(_as_unprivileged(bench_cmd("report", str(target))),
+            p = subprocess.run(as_unprivileged(bench_cmd("report", str(target))),
                                capture_output=True, text=True, timeout=120)
             assert p.returncode == 2 and p.stdout == "", (target, p.stdout, p.stderr)
             assert p.stderr.strip() == f"error: {what} cannot be read (Permission denied); " + (

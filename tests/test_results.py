@@ -56,15 +56,20 @@ def test_a_resume_that_writes_rows_is_recorded_in_the_manifest(tmp_path):
     assert all(r["at"] >= m0["created"] for r in m["resumes"])
 
 
-def test_torn_last_line_is_quarantined(tmp_path, capsys):
+def two_rows_the_last_torn(tmp_path):
+    """A run dir whose second row's write was cut short; returns its episodes.csv."""
     rd = RunDir(tmp_path / "r")
     rd.open({"a": 1}, {})
     rd.append(make_row(0))
     rd.append(make_row(1))
     rd.close()
     p = tmp_path / "r" / "episodes.csv"
-    data = p.read_bytes()
-    p.write_bytes(data[:-7])  # a write cut short
+    p.write_bytes(p.read_bytes()[:-7])
+    return p
+
+
+def test_torn_last_line_is_quarantined(tmp_path, capsys):
+    p = two_rows_the_last_torn(tmp_path)
     rd = RunDir(tmp_path / "r")
     done = rd.open({"a": 1}, {})
     rd.close()
@@ -77,13 +82,7 @@ def test_torn_last_line_is_quarantined(tmp_path, capsys):
 def test_a_start_refused_by_its_rows_leaves_the_torn_line_where_it_is(tmp_path):
     """The rows are refused (here: not this plan's) before anything is repaired: the file, its
     torn tail and the dir's listing are as they were."""
-    rd = RunDir(tmp_path / "r")
-    rd.open({"a": 1}, {})
-    rd.append(make_row(0))
-    rd.append(make_row(1))
-    rd.close()
-    p = tmp_path / "r" / "episodes.csv"
-    p.write_bytes(p.read_bytes()[:-7])
+    p = two_rows_the_last_torn(tmp_path)
     before, names = p.read_bytes(), sorted(x.name for x in (tmp_path / "r").iterdir())
 
     def refuse(done):
