@@ -353,7 +353,7 @@ def cmd_run(a) -> int:
                        retry_errors=a.retry_errors, hard_reset=a.hard_reset, command=tuple(sys.argv),
                        quiet=a.quiet, executor=a.executor, ray_address=a.ray_address,
                        ray_policy_actors=a.ray_policy_actors, envs_per_worker=a.envs_per_worker)
-    summary = run(cfg, opts)  # it says "run dir: OUT" once the dir is open (nothing refused)
+    summary = run(cfg, opts)  # it says "run dir: OUT" once a worker has loaded the policy
     print(summary.line(), file=sys.stderr)
     return 1 if summary.errors else 0
 

@@ -314,6 +314,7 @@ class RayExecutor(LocalExecutor):
             raise BenchError(startup_error(str(e))) from None
         self.actors[wid] = actor
         self._state[wid] = {"scene": None, "since": None}
+        self.rd.announce()
 
     def check_pending(self, mine: dict) -> None:
         """Take on the replacement actors that have started; a replacement that cannot start

@@ -265,6 +265,7 @@ class RunDir:
         self._keys_checked: set[str] = set()  # the same for check_fingerprint_key
         self._resume: dict | None = None  # this start resumes a run: its record, not yet written
         self.rows_written = 0  # episode rows this start appended
+        self.announced = False  # announce() said "run dir: PATH"
 
     def open(self, config: dict, manifest_extra: dict, check=None) -> dict[str, dict]:
         """Lock, check or write the manifest, repair a torn line; return existing rows by key.
@@ -622,6 +623,14 @@ class RunDir:
                              durable=True)
         except OSError as e:
             raise self._unwritable(e) from None
+
+    def announce(self) -> None:
+        """Say "run dir: PATH" once, when the run is under way (its first worker has loaded the
+        policy, or there is nothing left to run): a start that fails before then (a policy that
+        cannot load, say) is one error line, not three."""
+        if not self.announced:
+            self.announced = True
+            print(f"run dir: {self.path}", file=sys.stderr, flush=True)
 
     def close(self) -> None:
         for f in (getattr(self, "_csv", None), getattr(self, "_att", None)):

@@ -160,13 +160,13 @@ def run(cfg: RunConfig, opts: ExecOptions) -> Summary:
                 "another version of the harness?); pass a new --out")
 
     done = rd.open(cfg.as_dict(), manifest, check=same_plan)
-    print(f"run dir: {opts.out}", file=sys.stderr)
     try:
         mine = specs[opts.shard[0]::opts.shard[1]] if opts.shard else specs
         todo = [s for s in mine if s.episode_key not in done
                 or (opts.retry_errors and done[s.episode_key]["status"] != "ok")]
         summary = Summary(planned=len(mine), skipped=len(mine) - len(todo))
         if not todo:
+            rd.announce()
             return summary
         backend = os.environ.get("MUJOCO_GL", "")
         t0 = time.time()
@@ -180,7 +180,7 @@ def run(cfg: RunConfig, opts: ExecOptions) -> Summary:
         return summary
     except BaseException as e:
         removed = rd.discard_if_unused()  # a start that failed before any episode leaves nothing
-        if removed:
+        if removed and rd.announced:  # else the error line alone: the dir is as it was, absent
             print(f"{opts.out}: removed (no episode was written)", file=sys.stderr)
         if isinstance(e, KeyboardInterrupt) and not rd.rows_written:
             # not "finished episodes are saved": this start saved none
@@ -403,6 +403,7 @@ class LocalExecutor:
                 self.give_up(wid, str(e))
                 return 0
             w["ready"] = True
+            self.rd.announce()
         elif kind == "fatal":
             if wid < self.n_initial:  # a start that fails: the config, the policy, the machine
                 raise BenchError(payload)

@@ -137,6 +137,23 @@ def test_a_replacement_that_cannot_start_leaves_the_sweep_to_the_others(tmp_path
     assert (out / "manifest.json").is_file() and not rows(out)
 
 
+def test_a_policy_that_cannot_load_in_its_worker_is_one_line(tmp_path):
+    """Its values pass the checks before the run; the worker's load fails (a corrupt
+    checkpoint, say). The run dir it made is removed, and the error is all that is printed:
+    not "run dir:", not "removed"."""
+    out = tmp_path / "r"
+    p = run_bench(*base(out, "tests.faulty:UnloadablePolicy", 1), timeout=120)
+    assert p.returncode == 2, p.stderr
+    assert p.stderr.strip().splitlines() == [
+        "error: Bad config for policy 'tests.faulty:UnloadablePolicy': injected: the checkpoint "
+        "cannot be loaded"], p.stderr
+    assert not out.exists()
+    # once a worker has loaded the policy, or when nothing is left to run, the dir is named
+    for _ in range(2):
+        p = run_bench(*base(out, "random", 1), check=True)
+        assert p.stderr.splitlines().count(f"run dir: {out}") == 1, p.stderr
+
+
 def test_a_worker_that_never_finishes_loading_is_one_line(tmp_path, monkeypatch):
     monkeypatch.setenv("BENCH_START_TIMEOUT_S", "5")
     out = tmp_path / "r"
