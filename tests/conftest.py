@@ -3,6 +3,14 @@ import os
 import pytest
 
 
+def pytest_xdist_auto_num_workers(config):
+    """`-n auto`: one test process per core, at most 4, and one per 8 GB of memory (a test's
+    processes can hold ~6 GB: a simulator per worker, a Ray cluster)."""
+    cpus = len(os.sched_getaffinity(0))
+    mem_gb = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
+    return max(1, min(cpus, 4, int(mem_gb // 8)))
+
+
 def pytest_configure(config):
     # Headless GL for in-process simulator tests (subprocess runs choose for themselves).
     from bench.render import setup_gl

@@ -261,14 +261,17 @@ def test_more_workers_than_the_cluster_can_place_is_one_line(tmp_path, ray_clust
     err = [ln for ln in p.stderr.splitlines() if ln.startswith("error:")]
     assert p.returncode == 2 and "Traceback" not in p.stderr and not out.exists(), p.stderr
     assert len(err) == 1 and "did not start within 5 s" in err[0] and "3 CPUs" in err[0]
-    # the same for shared policy actors (one CPU each here), before any env actor starts
+    # the same for shared policy actors (one CPU each here), before any env actor starts. The
+    # three that are placed must load within the limit on a loaded machine (tests run side by
+    # side), so it is longer here: the message must name the fourth, the one never placed
+    monkeypatch.setenv("BENCH_RAY_START_TIMEOUT_S", "20")
     p = run_bench("run", "--policy", "tests.standins.batch_policy:BatchStandIn", "--policy-arg",
                   f"log={tmp_path / 'batches.jsonl'}", "--suite", "libero_goal", "--tasks", "2", "--episodes-per-task", "4", *FAST, "--out",
                   str(out), "--executor", "ray", "--ray-address", ray_cluster, "--workers", "4",
                   "--ray-policy-actors", "4", timeout=300)
     err = [ln for ln in p.stderr.splitlines() if ln.startswith("error:")]
     assert p.returncode == 2 and "Traceback" not in p.stderr and not out.exists(), p.stderr
-    assert err == ["error: Ray policy actor 3 did not start within 5 s (each needs 1 CPU; the "
+    assert err == ["error: Ray policy actor 3 did not start within 20 s (each needs 1 CPU; the "
                    "cluster has 3 CPUs and 0 GPUs); lower --ray-policy-actors or add nodes"], err
 
 
