@@ -7,6 +7,8 @@ its environment fingerprint (package versions, renderer); a mismatch with the dr
 wrote the manifest, is refused before any episode runs, so rows never mix environments. The GL
 implementation ("gl") is the actors' own, not the driver's (a head node without a GPU may drive
 GPU workers): the first actor records it in the manifest and every other one must match it.
+With --video an env actor records into a folder of its own node and sends each finished video
+with its row: the driver, the run dir's only writer, saves it (no shared filesystem needed).
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from __future__ import annotations
 import collections
 import os
 import sys
+import tempfile
 import time
 
 from bench.errors import BenchError, PolicyActorLost, RunStopped
@@ -59,8 +62,13 @@ def _actor_classes(ray):
 
             setup_gl(claim_gpu=True)
             policy = ActorPolicy(policy_actor, args["policy"]) if policy_actor else None
+            # --video: recorded here, on this node, and sent to the driver with the row (the
+            # recorder makes the folder; it is removed again once empty)
+            self.video_dir = (os.path.join(tempfile.gettempdir(),
+                                           f"bench-videos-{os.getpid()}-{wid}")
+                              if args.get("video_dir") else None)
             self.worker = Worker(args["policy"], args["policy_config"], args["protocol"],
-                                 args.get("video_dir"), args.get("hard_reset", False),
+                                 self.video_dir, args.get("hard_reset", False),
                                  args.get("render_every_step", False), wid, policy=policy)
 
         def fingerprint(self):
@@ -82,13 +90,38 @@ def _actor_classes(ray):
 
             yield {"batch_started": len(items)}
             self.worker.slots = max(self.worker.slots, len(items))
+            specs = [(EpisodeSpec.from_dict(d), a) for d, a in items]
+            by_key = {s.episode_key: s for s, _ in specs}
             try:
-                yield from self.worker.iter_batch(
-                    [(EpisodeSpec.from_dict(d), a) for d, a in items])
+                for row in self.worker.iter_batch(specs):
+                    yield self.with_video(row, by_key[row["episode_key"]])
             except PolicyActorLost as e:  # the driver restarts the policy actor and this one
                 yield {"policy_actor_lost": str(e)}
             except RunStopped as e:  # every later episode would fail the same way
                 yield {"run_stopped": str(e)}
+
+        def with_video(self, row, spec):
+            """The row, with its finished video's bytes (taken off this node) as "_video"."""
+            if not self.video_dir or row["status"] != "ok" or "video_lost" in row.get("flags", ""):
+                return row
+            from pathlib import Path
+
+            from bench.video import video_name
+
+            path = Path(self.video_dir) / video_name(spec, bool(int(row["success"])))
+            try:
+                data = path.read_bytes()
+                path.unlink()
+            except OSError as e:  # recorded, then gone: lost, as a video that failed to write
+                self.worker.flag(row, "video_lost")
+                print(f"warning: video of {spec.episode_key} not saved: {e}", file=sys.stderr)
+                return row
+            for d in (path.parent / ".partial", path.parent):  # kept while a batch-mate records
+                try:
+                    d.rmdir()
+                except OSError:
+                    break
+            return {**row, "_video": data}
 
     @ray.remote
     class PolicyActor:
@@ -393,6 +426,15 @@ class RayExecutor(LocalExecutor):
         st["since"] = time.time()
         if not left:  # the batch is in: the actor takes the next one
             del self.inflight[gen]
+        video = item.pop("_video", None)
+        if video is not None:  # saved before its row: a row never stands for a missing file
+            from bench.video import publish
+            from bench.worker import Worker
+
+            lost = publish(self.args["video_dir"], spec, bool(int(item["success"])), video)
+            if lost:
+                Worker.flag(item, "video_lost")
+                print(f"warning: video of {spec.episode_key} not saved: {lost}", file=sys.stderr)
         return self.record(spec, item)
 
     def restart_policy_actor(self, wid: int, why: str, mine: dict) -> int:

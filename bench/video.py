@@ -4,7 +4,8 @@ Frames go to a temporary file named by the episode key (unique across workers), 
 outcome is known, so no worker ever overwrites another's video. A video is a side output: a
 recording that fails (the folder cannot be written, the disk is full, the encoder refuses a
 frame) never raises into the episode. ``close`` says what was lost and the row is flagged
-``video_lost``; the episode's outcome stands.
+``video_lost``; the episode's outcome stands. A Ray env actor records into a folder on its own
+node and sends each finished file with its row; the driver ``publish``es it into the run dir.
 """
 
 from __future__ import annotations
@@ -15,11 +16,54 @@ from pathlib import Path
 import numpy as np
 
 
+def stem(spec) -> str:
+    return (f"{spec.task_suite}_task{spec.task_id:02d}_{spec.dimension}"
+            f"_init{spec.init_state:02d}_seed{spec.seed}_{spec.episode_key[:8]}")
+
+
+def video_name(spec, success: bool) -> str:
+    """The finished video's file name: its episode and outcome."""
+    return f"{stem(spec)}_{'success' if success else 'failure'}.mp4"
+
+
+def _drop_other_outcome(video_dir: Path, spec, success: bool) -> None:
+    """A run killed after an earlier attempt's rename but before its row: that attempt's video of
+    the other outcome must not stay beside this row, saved or lost."""
+    try:
+        (video_dir / video_name(spec, not success)).unlink(missing_ok=True)
+    except OSError:
+        pass
+
+
+def publish(video_dir, spec, success: bool, data: bytes) -> str | None:
+    """Write a finished video recorded elsewhere (a Ray actor's node) under its final name in
+    ``video_dir``, as ``Recorder.close`` does: by way of ``.partial/``, fsynced before the rename.
+    Returns why it was lost, or None."""
+    video_dir = Path(video_dir)
+    tmp = video_dir / ".partial" / video_name(spec, success)
+    try:
+        tmp.parent.mkdir(parents=True, exist_ok=True)
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, video_dir / video_name(spec, success))
+        return None
+    except OSError as e:
+        try:
+            tmp.unlink(missing_ok=True)
+        except OSError:
+            pass
+        return f"{type(e).__name__}: {e}"
+    finally:
+        _drop_other_outcome(video_dir, spec, success)
+
+
 class Recorder:
     def __init__(self, video_dir, spec, fps: int = 20):
         self.dir = Path(video_dir)
-        self.stem = (f"{spec.task_suite}_task{spec.task_id:02d}_{spec.dimension}"
-                     f"_init{spec.init_state:02d}_seed{spec.seed}_{spec.episode_key[:8]}")
+        self.spec = spec
+        self.stem = stem(spec)
         # out of videos/ itself, so that videos/*.mp4 are finished videos only
         self.tmp = self.dir / ".partial" / f"{self.stem}.mp4"
         self.fps = fps
@@ -43,6 +87,7 @@ class Recorder:
             if self._writer is None:
                 self._shape = frame.shape
                 h, w = frame.shape[:2]
+                self.tmp.parent.mkdir(parents=True, exist_ok=True)
                 self._writer = cv2.VideoWriter(str(self.tmp), cv2.VideoWriter_fourcc(*"mp4v"),
                                                self.fps, (w, h))
                 if not self._writer.isOpened():
@@ -78,19 +123,13 @@ class Recorder:
                 return self.lost
             with open(self.tmp, "rb+") as f:  # on disk before the name says it is done
                 os.fsync(f.fileno())
-            os.replace(self.tmp, self.dir / f"{self.stem}_{'success' if success else 'failure'}.mp4")
+            os.replace(self.tmp, self.dir / video_name(self.spec, success))
             return None
         except OSError as e:
             self.lost = f"{type(e).__name__}: {e}"
             return self.lost
         finally:
-            # a run killed after an earlier attempt's rename but before its row: that attempt's
-            # video of the other outcome must not stay beside this row, saved or lost
-            try:
-                (self.dir / f"{self.stem}_{'failure' if success else 'success'}.mp4").unlink(
-                    missing_ok=True)
-            except OSError:
-                pass
+            _drop_other_outcome(self.dir, self.spec, success)
             if self.lost:
                 self._discard()
 

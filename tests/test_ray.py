@@ -4,16 +4,19 @@ import csv
 import json
 import os
 import secrets
+import shlex
 import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
 
 from bench.errors import BenchError
-from tests.helpers import FAST, assert_all_ok_with_init0_retried, rows, run_bench
+from tests.helpers import (FAST, ROOT, assert_all_ok_with_init0_retried, bench_cmd, rows,
+                           run_bench)
 
 pytestmark = pytest.mark.sim
 
@@ -52,9 +55,22 @@ def ray_cluster(tmp_path_factory):
                        timeout=120)
 
 
+def frames(video: Path) -> list:
+    import cv2
+
+    cap, out = cv2.VideoCapture(str(video)), []
+    while True:
+        ok, frame = cap.read()
+        if not ok:
+            return out
+        out.append(frame)
+
+
 def test_ray_executor_matches_local_and_resumes(tmp_path, ray_cluster):
     common = ["run", "--policy", "random", "--suite", "libero_goal", "--tasks", "2",
-              "--episodes-per-task", "3", *FAST]
+              "--episodes-per-task", "3", "--video", *FAST]
+    scratch = Path(tempfile.gettempdir())
+    before = set(scratch.glob("bench-videos-*"))
     run_bench(*common, "--out", str(tmp_path / "local"), check=True)
     p = run_bench(*common, "--out", str(tmp_path / "ray"), "--executor", "ray",
                   "--ray-address", ray_cluster, "--workers", "2", check=True, timeout=600)
@@ -63,6 +79,18 @@ def test_ray_executor_matches_local_and_resumes(tmp_path, ray_cluster):
     assert sorted(map(key, loc)) == sorted(map(key, ray)) and len(ray) == 3
     outcome = {r["episode_key"]: (r["success"], r["steps"], r["status"]) for r in loc}
     assert all(outcome[r["episode_key"]] == (r["success"], r["steps"], r["status"]) for r in ray)
+    assert {r["worker"] for r in ray} == {"0", "1"} and not any(r["flags"] for r in ray)
+    # The actors recorded the videos on their node and sent them with their rows: the driver
+    # saved them in the run dir, the same videos as the local executor's, and the actors kept
+    # no copy
+    vids = {d: sorted((tmp_path / d / "videos").glob("*.mp4")) for d in ("local", "ray")}
+    assert [v.name for v in vids["ray"]] == [v.name for v in vids["local"]] and len(vids["ray"]) == 3
+    for a, b in zip(vids["local"], vids["ray"]):
+        fa, fb = frames(a), frames(b)
+        assert len(fa) == 2 + 6 and len(fa) == len(fb)
+        assert all((x == y).all() for x, y in zip(fa, fb))
+    assert not list((tmp_path / "ray" / "videos" / ".partial").iterdir())
+    assert set(scratch.glob("bench-videos-*")) == before
     # Resume: the same command finds everything done.
     p = run_bench(*common, "--out", str(tmp_path / "ray"), "--executor", "ray",
                   "--ray-address", ray_cluster, check=True)
@@ -77,6 +105,31 @@ def test_ray_executor_matches_local_and_resumes(tmp_path, ray_cluster):
     b = run_bench("report", str(tmp_path / "ray"), check=True).stdout
     assert "| 3 / 3 | 0 | complete |" in b
     assert a.replace(str(tmp_path / "local"), "RUN") == b.replace(str(tmp_path / "ray"), "RUN")
+
+
+def test_videos_reach_a_run_dir_the_actors_cannot_see(tmp_path, ray_cluster):
+    """As on a cluster without a shared filesystem: the driver runs in its own mount namespace,
+    its run dir on a tmpfs there, which the actors (outside it) cannot see. The videos must
+    reach it through the row stream; an actor writing to the run dir's path would leave them
+    on its own view of that path instead."""
+    private, copy = tmp_path / "private", tmp_path / "copy"
+    private.mkdir()
+    out = private / "r"
+    cmd = bench_cmd("run", "--policy", "random", "--suite", "libero_goal", "--tasks", "2",
+                    "--episodes-per-task", "2", "--video", *FAST, "--out", str(out),
+                    "--executor", "ray", "--ray-address", ray_cluster, "--workers", "2")
+    script = (f"mount -t tmpfs none {shlex.quote(str(private))} && {shlex.join(cmd)} && "
+              f"cp -a {shlex.quote(str(out))} {shlex.quote(str(copy))}")
+    p = subprocess.run(["unshare", "--map-root-user", "--mount", "sh", "-c", script],
+                       capture_output=True, text=True, timeout=600, cwd=ROOT, env=dict(os.environ))
+    assert p.returncode == 0, p.stderr
+    assert not list(private.rglob("*"))  # the actors' view of the run dir's path: untouched
+    rs = rows(copy)
+    vids = sorted((copy / "videos").glob("*.mp4"))
+    assert len(rs) == 2 and len(vids) == 2 and {r["worker"] for r in rs} == {"0", "1"}
+    assert sorted(v.stem.split("_")[-2] for v in vids) == sorted(r["episode_key"][:8] for r in rs)
+    assert all(len(frames(v)) == 2 + 6 for v in vids)
+    assert not any(r["flags"] for r in rs) and "warning" not in p.stderr, p.stderr
 
 
 def test_rows_from_another_gl_implementation_are_refused(tmp_path, ray_cluster):
