@@ -185,12 +185,12 @@ def test_a_worker_dying_mid_message_costs_only_its_episode(tmp_path):
 def test_hung_policy_hits_the_watchdog(tmp_path):
     out = tmp_path / "r"
     p = run_bench(*base(out, "tests.faulty:HangOncePolicy", 2, "--policy-arg",
-                        f"marker_dir={tmp_path}", "--episode-timeout", "20"))
+                        f"marker_dir={tmp_path}", "--episode-timeout", "30"))
     assert p.returncode == 0, p.stderr
     rs = rows(out)
     assert len(rs) == 2 and all(r["status"] == "ok" for r in rs)
     att = attempts(out)
-    assert len(att) == 1 and att[0]["error"].startswith("timeout: episode exceeded 20 s")
+    assert len(att) == 1 and att[0]["error"].startswith("timeout: episode exceeded 30 s")
 
 
 def test_truncated_csv_is_repaired_and_completed(tmp_path):

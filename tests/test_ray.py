@@ -442,7 +442,9 @@ def test_a_row_already_back_is_read_before_the_watchdog_times_its_batch_out(tmp_
     row that came back in time is read and published; it must not be thrown away for a
     "timeout" row (under --retries 0, the final one) as the local executor would not."""
     out = tmp_path / "r"
-    timeout = 20
+    # a batch's deadline counts the actor's first scene build, which another test process
+    # beside this one (the suite runs in two) can slow to ~15 s
+    timeout = 45
     p = run_hooked("stall_first_row", "run", "--policy", "random", "--suite", "libero_goal",
                    "--tasks", "2", "--episodes-per-task", "2", *FAST, "--out", str(out),
                    "--executor", "ray", "--ray-address", ray_cluster, "--workers", "2",
