@@ -17,7 +17,9 @@ The `workers` scenario compares `--workers 1` with `--workers 2` as the executor
 twice, in the order 1, 2, 2, 1 (this VM's speed drifts by 10-20% over minutes; the order cancels
 a steady drift). `workers_one_thread` does the same with one render thread per process on both
 sides (llvmpipe's threads otherwise let a lone worker use part of the second core), and
-`workers_state` with an image-free policy.
+`workers_state` with an image-free policy. Before and after each of these rows it measures
+the machine's own scaling, two processes against one, on a pure-Python loop and on a
+memory-bound copy: work that is not the harness's, so the ceiling of a ratio measured then.
 `plus` samples LIBERO-Plus variants across the suite's ten tasks (nearly a scene per variant,
 the worst case for scene reuse); `plus_task` samples them from one base task, as a sweep's
 worker meets them. `--abba` runs each standard-vs-harness row as standard, harness, harness,
@@ -166,6 +168,42 @@ def _rate(label: str, runs: list[dict]) -> str:
     return out
 
 
+def _burn(kind: str) -> float:
+    """Seconds for a fixed piece of work: a pure-Python loop ("cpu"), or copying a 64 MB array
+    back and forth ("memory", bound by the memory bus the two cores share)."""
+    t0 = time.perf_counter()
+    if kind == "cpu":
+        x = 0
+        for i in range(30_000_000):
+            x += i * i % 7
+    else:
+        import numpy as np
+
+        a = np.ones(8 * 2**20)
+        b = np.empty_like(a)
+        for _ in range(60):
+            np.copyto(b, a)
+            b += 1.0
+    return time.perf_counter() - t0
+
+
+def machine_scaling() -> str:
+    """What two processes get out of this machine against one, for work that is not the
+    harness's: the ceiling of any `--workers 2` ratio measured now. On a VM it moves with the
+    host's load (steal, a memory bus shared with other guests)."""
+    import multiprocessing as mp
+
+    out = []
+    ctx = mp.get_context("spawn")
+    for kind in ("cpu", "memory"):
+        with ctx.Pool(1) as pool:
+            one = pool.map(_burn, [kind])[0]
+        with ctx.Pool(2) as pool:
+            two = max(pool.map(_burn, [kind, kind]))
+        out.append(f"{kind} {2 * one / two:.2f}x")
+    return ", ".join(out)
+
+
 def _peak_self() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
@@ -279,7 +317,7 @@ def main() -> None:
         res["outcomes"] = {k: list(v) for k, v in res["outcomes"].items()}
         print(json.dumps(res))
         return
-    table = []
+    table, notes = [], []
     all_scn = scenarios(a.policy, a.max_steps, a.episodes, a.scaling_episodes)
     unknown = [n for n in a.scenarios.split(",") if n not in all_scn]
     if unknown:
@@ -291,12 +329,16 @@ def main() -> None:
             # takes does not favour either side
             env = {"LP_NUM_THREADS": "0"} if name == "workers_one_thread" else None
             runs: dict[int, list] = {1: [], 2: []}
+            scaling = [machine_scaling()]
             for w in (1, 2, 2, 1):
                 r = child("harness", {**scn, "workers": w}, env)
                 runs[w].append(r)
                 print(f"  {name} --workers {w}: {_eph(r):.0f} ep/h",
                       file=sys.stderr, flush=True)
+            scaling.append(machine_scaling())
             table.append(_scaling_row(name, runs[1], runs[2]))
+            notes.append(f"{name}: the machine's own scaling, 2 processes vs 1, before the row: "
+                         f"{scaling[0]}; after it: {scaling[1]}")
         elif name == "memory":
             h = child("harness", scn)
             table.append((name, f"{h['episodes']} episodes", f"RSS after ep 10: "
@@ -327,6 +369,8 @@ def main() -> None:
     print("|---|---|---|---|---|---|")
     for row in table:
         print(f"| {row[0]} | {row[1]} | {row[2]} | {row[3]:.2f} | {row[4]} | {row[5]} |")
+    for note in notes:
+        print(f"\n{note}")
 
 
 if __name__ == "__main__":
