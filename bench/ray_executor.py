@@ -113,8 +113,7 @@ def _actor_classes(ray):
                 data = path.read_bytes()
                 path.unlink()
             except OSError as e:  # recorded, then gone: lost, as a video that failed to write
-                self.worker.flag(row, "video_lost")
-                print(f"warning: video of {spec.episode_key} not saved: {e}", file=sys.stderr)
+                self.worker.video_lost(row, e)
                 return row
             for d in (path.parent / ".partial", path.parent):  # kept while a batch-mate records
                 try:
@@ -433,8 +432,7 @@ class RayExecutor(LocalExecutor):
 
             lost = publish(self.args["video_dir"], spec, bool(int(item["success"])), video)
             if lost:
-                Worker.flag(item, "video_lost")
-                print(f"warning: video of {spec.episode_key} not saved: {lost}", file=sys.stderr)
+                Worker.video_lost(item, lost)
         return self.record(spec, item)
 
     def restart_policy_actor(self, wid: int, why: str, mine: dict) -> int:

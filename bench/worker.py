@@ -194,9 +194,7 @@ class Worker:
             if st["recorder"]:
                 lost = st["recorder"].close(bool(out["success"]))
                 if lost:  # the episode ran: its row stands, flagged; the video is lost
-                    self.flag(st["row"], "video_lost")
-                    print(f"warning: video of {st['spec'].episode_key} not saved: {lost}",
-                          file=sys.stderr)
+                    self.video_lost(st["row"], lost)
             self.finish(st)
         except (EpisodeError, BenchError) as e:
             self.fail(st, e)
@@ -204,6 +202,12 @@ class Worker:
     @staticmethod
     def flag(row: dict, flag: str) -> None:
         row["flags"] = ";".join(filter(None, [row.get("flags"), flag]))
+
+    @classmethod
+    def video_lost(cls, row: dict, why) -> None:
+        """The episode ran and its row stands, flagged: only its video is lost."""
+        cls.flag(row, "video_lost")
+        print(f"warning: video of {row['episode_key']} not saved: {why}", file=sys.stderr)
 
     def fail(self, st: dict, e: Exception) -> None:
         phase = getattr(e, "phase", "config")
