@@ -67,6 +67,10 @@ def _actor_classes(ray):
             self.video_dir = (os.path.join(tempfile.gettempdir(),
                                            f"bench-videos-{os.getpid()}-{wid}")
                               if args.get("video_dir") else None)
+            if self.video_dir:  # what actors killed mid-episode on this node left
+                from bench.video import sweep_stale_node_dirs
+
+                sweep_stale_node_dirs(tempfile.gettempdir())
             self.worker = Worker(args["policy"], args["policy_config"], args["protocol"],
                                  self.video_dir, args.get("hard_reset", False),
                                  args.get("render_every_step", False), wid, policy=policy)

@@ -555,6 +555,10 @@ class RunDir:
             p.unlink(missing_ok=True)
         self.close()
         try:
+            (aside / "videos").rmdir()  # an interrupted first episode's, swept: empty
+        except OSError:
+            pass
+        try:
             aside.rmdir()
         except OSError:  # something else was in it: put it back
             os.rename(aside, self.path)

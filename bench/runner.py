@@ -170,12 +170,18 @@ def run(cfg: RunConfig, opts: ExecOptions) -> Summary:
             return summary
         backend = os.environ.get("MUJOCO_GL", "")
         t0 = time.time()
-        if opts.executor == "ray":
-            from bench.ray_executor import run_ray
+        try:
+            if opts.executor == "ray":
+                from bench.ray_executor import run_ray
 
-            run_ray(cfg, opts, todo, rd, summary, backend)
-        else:
-            LocalExecutor(cfg, opts, rd, summary, backend).run(todo)
+                run_ray(cfg, opts, todo, rd, summary, backend)
+            else:
+                LocalExecutor(cfg, opts, rd, summary, backend).run(todo)
+        finally:
+            if opts.video:  # the workers are gone: what they left unfinished is no video
+                from bench.video import sweep_partials
+
+                sweep_partials(rd.path / "videos", todo)
         summary.wall_s = time.time() - t0
         return summary
     except BaseException as e:

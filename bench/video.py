@@ -59,6 +59,54 @@ def publish(video_dir, spec, success: bool, data: bytes) -> str | None:
         _drop_other_outcome(video_dir, spec, success)
 
 
+def sweep_partials(video_dir, specs) -> None:
+    """Remove the unfinished recordings of ``specs`` from ``video_dir/.partial``, once no worker
+    records them: what a worker killed mid-episode left of an episode that then errored for good
+    (a retry records over the same file), or a driver killed between a Ray video's write and its
+    rename. Only these episodes' files: a sibling shard may be recording its own."""
+    part = Path(video_dir) / ".partial"
+    try:
+        names = set(os.listdir(part))
+    except OSError:
+        return
+    for spec in specs:
+        for name in (f"{stem(spec)}.mp4", video_name(spec, True), video_name(spec, False)):
+            if name in names:
+                try:
+                    (part / name).unlink()
+                except OSError:
+                    pass
+    try:
+        part.rmdir()  # only once empty
+    except OSError:
+        pass
+
+
+def sweep_stale_node_dirs(root, prefix: str = "bench-videos-") -> None:
+    """Remove the recording folders ``root/<prefix><pid>-<wid>`` of Ray env actors that are dead
+    on this node (killed mid-episode, their partial video left behind). A folder whose pid is
+    alive, or that is not named so, is left alone."""
+    try:
+        entries = os.listdir(root)
+    except OSError:
+        return
+    import shutil
+
+    for name in entries:
+        if not name.startswith(prefix):
+            continue
+        pid, _, wid = name[len(prefix):].partition("-")
+        if not (pid.isdigit() and wid.isdigit()) or int(pid) == os.getpid():
+            continue
+        try:
+            os.kill(int(pid), 0)
+            continue  # alive (or another user's: PermissionError below)
+        except ProcessLookupError:
+            shutil.rmtree(os.path.join(root, name), ignore_errors=True)
+        except OSError:
+            continue
+
+
 class Recorder:
     def __init__(self, video_dir, spec, fps: int = 20):
         self.dir = Path(video_dir)

@@ -1,5 +1,7 @@
 """The loop's wait / replan / step-limit behaviour: on a tiny fake env, then on the real one."""
 
+import os
+
 import numpy as np
 import pytest
 
@@ -194,6 +196,38 @@ def test_the_recorder_never_raises_and_says_what_it_lost(tmp_path):
     assert r.close(False) == f"{r.stem}.mp4 holds 1 of its 3 frames (disk full?)"
     # lost or saved, an earlier attempt's video of the other outcome does not stay
     assert list((tmp_path / "v").rglob("*.mp4")) == []
+
+
+def test_sweeps_remove_only_unfinished_recordings_nobody_is_writing(tmp_path):
+    """The end of a run removes its own episodes' partial recordings, not a sibling shard's nor a
+    finished video; a Ray actor removes the folders of dead actors on its node, not live ones."""
+    import subprocess
+    import sys
+
+    from bench.video import stem, sweep_partials, sweep_stale_node_dirs, video_name
+
+    mine, other = spec(init_state=0), spec(init_state=1)
+    part = tmp_path / "v" / ".partial"
+    part.mkdir(parents=True)
+    for name in (f"{stem(mine)}.mp4", video_name(mine, True), f"{stem(other)}.mp4"):
+        (part / name).write_bytes(b"x")
+    (tmp_path / "v" / video_name(mine, False)).write_bytes(b"done")
+    sweep_partials(tmp_path / "v", [mine])
+    assert [p.name for p in part.iterdir()] == [f"{stem(other)}.mp4"]
+    assert (tmp_path / "v" / video_name(mine, False)).exists()
+    sweep_partials(tmp_path / "v", [other])
+    assert not part.exists() and (tmp_path / "v").exists()
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True, check=True).stdout.strip()
+    node = tmp_path / "node"
+    names = [f"bench-videos-{dead}-3", f"bench-videos-{os.getppid()}-0",
+             f"bench-videos-{os.getpid()}-1", "bench-videos-x-1", "other-1-2"]
+    for n in names:
+        (node / n / ".partial").mkdir(parents=True)
+        (node / n / ".partial" / "a.mp4").write_bytes(b"x")
+    sweep_stale_node_dirs(node)
+    assert sorted(p.name for p in node.iterdir()) == sorted(names[1:])
 
 
 class CountingRecorder:

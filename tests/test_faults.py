@@ -80,6 +80,20 @@ def test_worker_killed_mid_episode_is_replaced_and_retried(tmp_path):
     assert len(att) == 1 and att[0]["error"].startswith("worker: process died (exit code -9)")
 
 
+def test_a_killed_episodes_partial_video_does_not_outlive_the_run(tmp_path):
+    """Init state 0's worker dies mid-episode, its recording half-written; with no retry left
+    the episode errors for good, and the run must not leave that recording behind (a retry
+    would record over it; nothing else would)."""
+    out = tmp_path / "r"
+    p = run_bench(*base(out, "tests.faulty:CrashOncePolicy", 2, "--retries", "0", "--video",
+                        "--policy-arg", f"marker_dir={tmp_path}"))
+    assert p.returncode == 1 and "1 errored for good" in p.stderr, p.stderr
+    rs = {r["init_state"]: r for r in rows(out)}
+    assert rs["0"]["status"] == "error" and rs["1"]["status"] == "ok"
+    vids = sorted(v.name for v in (out / "videos").iterdir())
+    assert len(vids) == 1 and "_init01_" in vids[0] and vids[0].endswith(".mp4"), vids
+
+
 def test_an_episode_that_kills_its_batch_is_retried_alone(tmp_path):
     """With --envs-per-worker 2, init state 0 kills the worker whenever it is batched with
     another episode: both episodes lose their first attempt, and each is retried alone, so

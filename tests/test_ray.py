@@ -227,14 +227,19 @@ def test_a_lost_policy_actor_is_restarted_and_its_episode_retried(tmp_path, ray_
 def test_a_batch_streams_its_rows_so_a_lost_actor_costs_only_the_running(tmp_path, ray_cluster):
     """--envs-per-worker 2 on Ray: init state 1 ends at its first query (a counted failure);
     the env actor then dies while init state 0 goes on alone. The ended episode's row came back
-    as it ended, so only init state 0 is lost and retried."""
+    as it ended, so only init state 0 is lost and retried. The dead actor's half-written video
+    of init state 0 is removed from its node by the actor that replaces it there."""
     out = tmp_path / "r"
+    scratch = Path(tempfile.gettempdir())
+    before = set(scratch.glob("bench-videos-*"))
     p = run_bench("run", "--policy", "tests.faulty:BatchFaultsPolicy", "--policy-arg",
                   f"marker_dir={tmp_path}", "--policy-arg", "mode=nan_then_crash", "--suite",
                   "libero_goal", "--tasks", "2", "--episodes-per-task", "2", *FAST,
-                  "--envs-per-worker", "2", "--out", str(out), "--executor", "ray",
+                  "--envs-per-worker", "2", "--video", "--out", str(out), "--executor", "ray",
                   "--ray-address", ray_cluster, timeout=600)
     assert p.returncode == 0, p.stderr
+    assert set(scratch.glob("bench-videos-*")) == before
+    assert len(list((out / "videos").glob("*.mp4"))) == 2 and not (out / "videos" / ".partial").exists()
     rs = {r["init_state"]: r for r in rows(out)}
     assert rs["1"]["attempt"] == "1" and rs["1"]["error"].startswith("invalid_action")
     assert rs["0"]["attempt"] == "2" and rs["0"]["status"] == "ok"
