@@ -93,7 +93,6 @@ def _actor_classes(ray):
             from bench.spec import EpisodeSpec
 
             yield {"batch_started": len(items)}
-            self.worker.slots = max(self.worker.slots, len(items))
             specs = [(EpisodeSpec.from_dict(d), a) for d, a in items]
             by_key = {s.episode_key: s for s, _ in specs}
             try:

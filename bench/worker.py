@@ -240,6 +240,8 @@ class Worker:
         episodes still running."""
         from bench.episode import _phase
 
+        # K envs live at once: the scene LRU must not close one that a batch-mate still steps
+        self.slots = max(self.slots, len(items))
         states, emitted = [], set()
 
         def ended():
@@ -375,7 +377,6 @@ def _worker_main(wid: int, args: dict, inbox, outbox) -> None:
         if msg is None:
             break
         items = [(EpisodeSpec.from_dict(d), attempt) for d, attempt in msg]
-        worker.slots = max(worker.slots, len(items))
         outbox.send(("start", wid, [s.episode_key for s, _ in items]))
         try:
             for row in worker.iter_batch(items):

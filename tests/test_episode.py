@@ -246,3 +246,20 @@ def test_the_video_has_a_frame_per_step_and_the_first_the_policy_saw(wait):
     out = run_episode(FakeEnv(), CountingPolicy(), spec(wait_steps=wait, max_steps=7),
                       init_state=None, recorder=rec)
     assert out["steps"] == 7 and rec.frames == 7 + (wait if wait else 1)
+
+
+@pytest.mark.sim
+def test_a_batch_of_more_episodes_than_the_scene_cache_keeps_every_env_alive():
+    """Worker.iter_batch steps K envs of one scene in lockstep: each must stay built until its
+    episode ends, whoever calls it (the scene LRU holds one scene per slot)."""
+    import dataclasses
+
+    from bench.plan import RunConfig, plan
+    from bench.worker import MAX_SCENES, Worker
+
+    specs = plan(RunConfig(policy="random", suite="libero_goal", tasks=(2,),
+                           episodes_per_task=MAX_SCENES + 1, max_steps=4, image_size=64))
+    specs = [dataclasses.replace(s, wait_steps=1) for s in specs]
+    w = Worker("random", {}, "openpi")
+    rows = list(w.iter_batch([(s, 1) for s in specs]))
+    assert [(r["status"], r["error"], r["steps"]) for r in rows] == [("ok", "", 4)] * len(specs)
