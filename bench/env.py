@@ -20,8 +20,11 @@ Non-obvious behaviours:
 
 from __future__ import annotations
 
+import atexit
+import gc
 import math
 import time
+import weakref
 from typing import Any, Sequence
 
 import numpy as np
@@ -38,6 +41,40 @@ RESTORED_FIELDS = (
     "geom_rgba", "geom_matid", "mat_rgba", "mat_texid", "mat_emission", "mat_specular",
     "mat_shininess", "mat_reflectance", "mat_texrepeat", "body_pos", "body_quat",
 )
+
+
+def _unpin_import_frames() -> None:
+    """PyOpenGL 4 keeps the ImportError of its optional C layer (``OpenGL_accelerate``, not
+    installed) in ``OpenGL._dispatch._IMPORT_ERROR``. Its traceback's frames reach back through
+    every caller of the first ``import OpenGL``: in a worker that is the first LiberoEnv's
+    ``__init__``, so that scene (model, data, controller, ~300 MB) stayed alive for the life of
+    the process after it was closed. The error's message is all PyOpenGL reads of it."""
+    import sys
+
+    err = getattr(sys.modules.get("OpenGL._dispatch"), "_IMPORT_ERROR", None)
+    if isinstance(err, BaseException):
+        err.__traceback__ = None
+
+
+_LIVE: "weakref.WeakSet[LiberoEnv]" = weakref.WeakSet()
+_REGISTERED = False
+
+
+def _close_all() -> None:
+    for env in list(_LIVE):
+        env.close()
+
+
+def _close_at_exit(env: "LiberoEnv") -> None:
+    """Close every env still open when the interpreter exits, while its GL display is alive:
+    robosuite terminates the EGL display at exit (registered when the first scene made its
+    context), and a context freed after that, by the last collection, prints an EGLError.
+    Registered after that first build, so it runs before the display's termination."""
+    global _REGISTERED
+    if not _REGISTERED:
+        atexit.register(_close_all)
+        _REGISTERED = True
+    _LIVE.add(env)
 
 
 class LiberoEnv:
@@ -71,6 +108,8 @@ class LiberoEnv:
             hard_reset=hard_reset, horizon=100_000,
         )
         self.build_s = time.perf_counter() - t0
+        _unpin_import_frames()
+        _close_at_exit(self)
         self.language = self._env.language_instruction
         self._perturbations: list = []
         self._instruction = self.language
@@ -325,10 +364,17 @@ class LiberoEnv:
         return {cam: img.copy() for cam, img in out.items()}
 
     def close(self) -> None:
+        if self._env is None:
+            return
         try:
             self._env.close()
         except Exception:  # closing a broken GL context must not mask the real error
             pass
+        # robosuite's objects hold the scene's model and data in reference cycles (robot,
+        # controller, observables, the stepper): free them now, not at a later collection,
+        # after the next scene has been built beside them (~300 MB more at each build)
+        self._env = self._stepper = None
+        gc.collect()
 
 
 def quat_angle_deg(q1, q2) -> float:

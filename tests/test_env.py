@@ -199,3 +199,45 @@ def test_fixtures_vary_by_episode_and_follow_the_fixture_seed():
     sampler.sample = real
     assert np.array_equal(a, fixtures([7, 1, 4, 0]))
     env.close()
+
+
+_FREED = r"""
+import resource, sys, weakref
+from bench.render import setup_gl
+setup_gl()
+from bench.env import LiberoEnv
+from bench.suites import load_init_states, suite_tasks
+task = suite_tasks("libero_goal")[2]
+init = load_init_states(task.init_states_file)
+sims = []
+for _ in range(3):
+    env = LiberoEnv(task.bddl_file, image_size=32)
+    env.reset(seed=0, options={"init_state": init[0]})
+    env.step([0, 0, 0, 0, 0, 0, -1], render=True)
+    env.images()
+    sims.append(weakref.ref(env.sim))
+    env.close()
+    print("alive after close:", [s() is not None for s in sims], flush=True)
+env = LiberoEnv(task.bddl_file, image_size=32)  # left open at exit
+"""
+
+
+def test_a_closed_scene_is_freed_at_once_and_an_open_one_closes_quietly_at_exit():
+    """Each scene (model, data, GL context: ~700 MB on this renderer) must be freed when it is
+    closed, before a next one is built beside it. The first one built in a process was kept for
+    good (PyOpenGL keeps the traceback of its first import, whose frames held that scene), and
+    later ones until some collection ran. A scene still open at exit closes before robosuite
+    terminates the EGL display, without an error printed."""
+    import os
+    import subprocess
+    import sys
+
+    from tests.helpers import ROOT
+
+    p = subprocess.run([sys.executable, "-c", _FREED], capture_output=True, text=True,
+                       timeout=300, cwd=ROOT, env=dict(os.environ))
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.splitlines() == ["alive after close: [False]",
+                                     "alive after close: [False, False]",
+                                     "alive after close: [False, False, False]"], p.stdout
+    assert "Exception ignored" not in p.stderr and "EGLError" not in p.stderr, p.stderr
