@@ -40,6 +40,9 @@ RESTORED_FIELDS = (
     "light_castshadow", "light_active", "light_attenuation", "light_cutoff", "light_exponent",
     "geom_rgba", "geom_matid", "mat_rgba", "mat_texid", "mat_emission", "mat_specular",
     "mat_shininess", "mat_reflectance", "mat_texrepeat", "body_pos", "body_quat",
+    # not a perturbation's: robosuite hides a site at reset by negating its alpha, and LIBERO
+    # shows a lit burner with 1 - alpha, so each reset with the stove on drifts it further
+    "site_rgba",
 )
 
 

@@ -89,6 +89,30 @@ def test_soft_reset_matches_hard_reset(task_id):
         assert np.array_equal(fixtures[True, ep], fixtures[False, ep])
 
 
+def test_a_lit_stove_does_not_drift_its_burners_visibility_across_soft_resets():
+    """robosuite hides a site at reset by negating its alpha; LIBERO shows a lit burner with
+    1 - alpha. Without restoring site_rgba, each soft reset after the stove was lit pushed the
+    burner's alpha one further from a fresh scene's (-1, then -2, ...); a hard reset rebuilds it."""
+    from bench.env import LiberoEnv
+    from bench.suites import load_init_states, suite_tasks
+
+    task = suite_tasks("libero_goal")[7]  # "turn on the stove"
+    init = load_init_states(task.init_states_file)
+    env = LiberoEnv(task.bddl_file, image_size=32)
+    try:
+        env.reset(seed=7, options={"init_state": init[0]})
+        fresh = env.model.site_rgba.copy()
+        e = env.robosuite_env
+        for j in e.get_object("flat_stove_1").joints:  # turn the knob: the burner lights
+            e.sim.data.qpos[e.sim.model.get_joint_qpos_addr(j)] = 1.0
+        env.step([0, 0, 0, 0, 0, 0, -1])
+        assert not np.array_equal(env.model.site_rgba, fresh)  # lit: the burner shows
+        env.reset(seed=7, options={"init_state": init[0]})
+        assert np.array_equal(env.model.site_rgba, fresh)
+    finally:
+        env.close()
+
+
 def test_two_envs_in_one_process_render_their_own_scene(libero_env, init_states):
     """robosuite renders into the last-made-current GL context; the wrapper makes its own current."""
     from bench.env import LiberoEnv
