@@ -30,6 +30,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from bench.errors import EpisodeError
+from bench.render import unpin_import_frames
 from bench.suites import configure_libero
 
 CAMERAS = {"agentview": "agentview", "wrist": "robot0_eye_in_hand"}
@@ -44,19 +45,6 @@ RESTORED_FIELDS = (
     # shows a lit burner with 1 - alpha, so each reset with the stove on drifts it further
     "site_rgba",
 )
-
-
-def _unpin_import_frames() -> None:
-    """PyOpenGL 4 keeps the ImportError of its optional C layer (``OpenGL_accelerate``, not
-    installed) in ``OpenGL._dispatch._IMPORT_ERROR``. Its traceback's frames reach back through
-    every caller of the first ``import OpenGL``: in a worker that is the first LiberoEnv's
-    ``__init__``, so that scene (model, data, controller, ~300 MB) stayed alive for the life of
-    the process after it was closed. The error's message is all PyOpenGL reads of it."""
-    import sys
-
-    err = getattr(sys.modules.get("OpenGL._dispatch"), "_IMPORT_ERROR", None)
-    if isinstance(err, BaseException):
-        err.__traceback__ = None
 
 
 _LIVE: "weakref.WeakSet[LiberoEnv]" = weakref.WeakSet()
@@ -111,7 +99,7 @@ class LiberoEnv:
             hard_reset=hard_reset, horizon=100_000,
         )
         self.build_s = time.perf_counter() - t0
-        _unpin_import_frames()
+        unpin_import_frames()  # where this build was the first to import OpenGL
         _close_at_exit(self)
         self.language = self._env.language_instruction
         self._perturbations: list = []

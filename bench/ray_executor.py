@@ -64,13 +64,13 @@ def _actor_classes(ray):
             policy = ActorPolicy(policy_actor, args["policy"]) if policy_actor else None
             # --video: recorded here, on this node, and sent to the driver with the row (the
             # recorder makes the folder; it is removed again once empty)
-            self.video_dir = (os.path.join(tempfile.gettempdir(),
-                                           f"bench-videos-{os.getpid()}-{wid}")
-                              if args.get("video_dir") else None)
-            if self.video_dir:  # what actors killed mid-episode on this node left
-                from bench.video import sweep_stale_node_dirs
+            self.folder = None
+            if args.get("video_dir"):
+                from bench.video import NodeFolder
 
-                sweep_stale_node_dirs(tempfile.gettempdir())
+                self.folder = NodeFolder(tempfile.gettempdir(), wid)
+                self.folder.sweep()  # what actors killed mid-episode on this node left
+            self.video_dir = self.folder.path if self.folder else None
             self.worker = Worker(args["policy"], args["policy_config"], args["protocol"],
                                  self.video_dir, args.get("hard_reset", False),
                                  args.get("render_every_step", False), wid, policy=policy)
@@ -103,9 +103,22 @@ def _actor_classes(ray):
             except RunStopped as e:  # every later episode would fail the same way
                 yield {"run_stopped": str(e)}
 
+        def remove_folder(self):
+            """At the end of a run, before the driver kills this actor (no exit hooks run)."""
+            if self.folder:
+                self.folder.remove()
+
         def with_video(self, row, spec):
             """The row, with its finished video's bytes (taken off this node) as "_video"."""
-            if not self.video_dir or row["status"] != "ok" or "video_lost" in row.get("flags", ""):
+            if not self.folder:
+                return row
+            try:
+                return self._take_video(row, spec)
+            finally:
+                self.folder.tidy()  # once empty (a batch-mate may still be recording)
+
+        def _take_video(self, row, spec):
+            if row["status"] != "ok" or "video_lost" in row.get("flags", ""):
                 return row
             from pathlib import Path
 
@@ -118,11 +131,6 @@ def _actor_classes(ray):
             except OSError as e:  # recorded, then gone: lost, as a video that failed to write
                 self.worker.video_lost(row, e)
                 return row
-            for d in (path.parent / ".partial", path.parent):  # kept while a batch-mate records
-                try:
-                    d.rmdir()
-                except OSError:
-                    break
             return {**row, "_video": data}
 
     @ray.remote
@@ -259,6 +267,11 @@ class RayExecutor(LocalExecutor):
                         f"({self.last_loss}); {remaining} episodes were not run; the rows so far "
                         "are kept: fix the cluster and rerun the same command to resume")
         finally:
+            if not self.inflight and self.actors:  # idle: each removes its node folder first
+                try:
+                    ray.get([a.remove_folder.remote() for a in self.actors.values()], timeout=10)
+                except Exception:  # noqa: BLE001 - left for the next actor there to sweep
+                    pass
             for a in [*self.actors.values(), *(p[0] for p in self.pending.values())]:
                 ray.kill(a)
             for a in self.policy_actors:

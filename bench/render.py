@@ -228,6 +228,18 @@ def _egl_device(backend: str, claim_gpu: bool = False) -> None:
         os.environ["MUJOCO_EGL_DEVICE_ID"] = str(dev)
 
 
+def unpin_import_frames() -> None:
+    """PyOpenGL 4 keeps the ImportError of its optional C layer (``OpenGL_accelerate``, not
+    installed) in ``OpenGL._dispatch._IMPORT_ERROR``. Its traceback's frames reach back through
+    every caller of the first OpenGL import, with their locals: where that was a LiberoEnv's
+    ``__init__`` (a process whose first scene came before any ``gl_info()``), the scene (model,
+    data, controller, ~300 MB) stayed alive for good after it was closed. The error's message is
+    all PyOpenGL reads of it. Call after any code that may have imported OpenGL first."""
+    err = getattr(sys.modules.get("OpenGL._dispatch"), "_IMPORT_ERROR", None)
+    if isinstance(err, BaseException):
+        err.__traceback__ = None
+
+
 _GL_INFO: list = []
 
 
@@ -240,6 +252,7 @@ def gl_info() -> str | None:
     can be made here (the run itself then fails at its first render with the real error)."""
     if not _GL_INFO:
         _GL_INFO.append(_read_gl_info())
+        unpin_import_frames()
     return _GL_INFO[0]
 
 

@@ -554,10 +554,11 @@ class RunDir:
                   aside / ".manifest.lock"]:
             p.unlink(missing_ok=True)
         self.close()
-        try:
-            (aside / "videos").rmdir()  # an interrupted first episode's, swept: empty
-        except OSError:
-            pass
+        for d in (aside / "videos" / ".partial", aside / "videos"):  # swept, so empty
+            try:
+                d.rmdir()
+            except OSError:
+                break
         try:
             aside.rmdir()
         except OSError:  # something else was in it: put it back

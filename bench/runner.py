@@ -178,10 +178,11 @@ def run(cfg: RunConfig, opts: ExecOptions) -> Summary:
             else:
                 LocalExecutor(cfg, opts, rd, summary, backend).run(todo)
         finally:
-            if opts.video:  # the workers are gone: what they left unfinished is no video
-                from bench.video import sweep_partials
+            # the workers are gone: what they left unfinished is no video (also of an earlier
+            # start killed outright, or one with --video where this one has none)
+            from bench.video import sweep_partials
 
-                sweep_partials(rd.path / "videos", todo)
+            sweep_partials(rd.path / "videos", mine)
         summary.wall_s = time.time() - t0
         return summary
     except BaseException as e:

@@ -63,11 +63,14 @@ def sweep_partials(video_dir, specs) -> None:
     """Remove the unfinished recordings of ``specs`` from ``video_dir/.partial``, once no worker
     records them: what a worker killed mid-episode left of an episode that then errored for good
     (a retry records over the same file), or a driver killed between a Ray video's write and its
-    rename. Only these episodes' files: a sibling shard may be recording its own."""
+    rename. Only these episodes' files, and never the folder: a sibling shard may be recording
+    its own there."""
     part = Path(video_dir) / ".partial"
     try:
         names = set(os.listdir(part))
     except OSError:
+        return
+    if not names:
         return
     for spec in specs:
         for name in (f"{stem(spec)}.mp4", video_name(spec, True), video_name(spec, False)):
@@ -76,35 +79,80 @@ def sweep_partials(video_dir, specs) -> None:
                     (part / name).unlink()
                 except OSError:
                     pass
-    try:
-        part.rmdir()  # only once empty
-    except OSError:
-        pass
 
 
-def sweep_stale_node_dirs(root, prefix: str = "bench-videos-") -> None:
-    """Remove the recording folders ``root/<prefix><pid>-<wid>`` of Ray env actors that are dead
-    on this node (killed mid-episode, their partial video left behind). A folder whose pid is
-    alive, or that is not named so, is left alone."""
-    try:
-        entries = os.listdir(root)
-    except OSError:
-        return
-    import shutil
+NODE_PREFIX = "bench-videos-"
 
-    for name in entries:
-        if not name.startswith(prefix):
-            continue
-        pid, _, wid = name[len(prefix):].partition("-")
-        if not (pid.isdigit() and wid.isdigit()) or int(pid) == os.getpid():
-            continue
+
+class NodeFolder:
+    """A Ray env actor's recording folder on its own node, ``<tmp>/bench-videos-<pid>-<wid>-<token>``,
+    with a lock file beside it that the actor holds (flock) for as long as it lives. The lock,
+    not the pid, says whether its owner is alive: a pid may belong to another pid namespace
+    (containers sharing a /tmp) or be reused. ``sweep`` removes what dead actors left there
+    (killed mid-episode, their partial video with it); ``remove`` is the actor's own clean-up."""
+
+    def __init__(self, root: str, wid: int):
+        import fcntl
+        import secrets
+
+        self.root = root
+        self.path = os.path.join(root, f"{NODE_PREFIX}{os.getpid()}-{wid}-{secrets.token_hex(4)}")
         try:
-            os.kill(int(pid), 0)
-            continue  # alive (or another user's: PermissionError below)
-        except ProcessLookupError:
-            shutil.rmtree(os.path.join(root, name), ignore_errors=True)
+            self._fd: int | None = os.open(self.path + ".lock", os.O_CREAT | os.O_RDWR, 0o600)
+            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # a fresh name: never held
+        except OSError:  # an unwritable temp folder: the recorder says so, video by video
+            self._fd = None
+
+    def sweep(self) -> None:
+        import fcntl
+        import shutil
+
+        try:
+            entries = os.listdir(self.root)
         except OSError:
-            continue
+            return
+        for name in entries:
+            if not (name.startswith(NODE_PREFIX) and name.endswith(".lock")):
+                continue
+            lock = os.path.join(self.root, name)
+            if lock == self.path + ".lock":
+                continue
+            try:
+                fd = os.open(lock, os.O_RDWR)
+            except OSError:
+                continue
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:  # held: its actor is alive
+                os.close(fd)
+                continue
+            try:
+                shutil.rmtree(lock[:-len(".lock")], ignore_errors=True)
+                os.unlink(lock)
+            except OSError:
+                pass
+            finally:
+                os.close(fd)
+
+    def tidy(self) -> None:
+        """After a row: the folder goes once empty (a batch-mate may still be recording)."""
+        for d in (os.path.join(self.path, ".partial"), self.path):
+            try:
+                os.rmdir(d)
+            except OSError:
+                break
+
+    def remove(self) -> None:
+        import shutil
+
+        shutil.rmtree(self.path, ignore_errors=True)
+        try:
+            os.unlink(self.path + ".lock")
+        except OSError:
+            pass
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
 
 
 class Recorder:

@@ -36,10 +36,11 @@ def main() -> None:
     a = ap.parse_args()
 
     from bench.plan import RunConfig, plan
-    from bench.render import setup_gl
+    from bench.render import gl_info, setup_gl
     from bench.worker import Worker
 
     setup_gl()
+    gl_info()  # as a worker does before its first scene (it reports its GL implementation)
     cfg = RunConfig(policy="benchmarks.throughput:VisionScripted", suite=a.suite,
                     tasks=tuple(int(t) for t in a.tasks.split(",")), episodes_per_task=1,
                     image_size=a.image_size)

@@ -1,6 +1,6 @@
 """The loop's wait / replan / step-limit behaviour: on a tiny fake env, then on the real one."""
 
-import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -200,11 +200,12 @@ def test_the_recorder_never_raises_and_says_what_it_lost(tmp_path):
 
 def test_sweeps_remove_only_unfinished_recordings_nobody_is_writing(tmp_path):
     """The end of a run removes its own episodes' partial recordings, not a sibling shard's nor a
-    finished video; a Ray actor removes the folders of dead actors on its node, not live ones."""
+    finished video, nor the folder a sibling records in; a Ray actor removes the folders of
+    dead actors on its node (their lock free), not of live ones (their lock held)."""
     import subprocess
     import sys
 
-    from bench.video import stem, sweep_partials, sweep_stale_node_dirs, video_name
+    from bench.video import NodeFolder, stem, sweep_partials, video_name
 
     mine, other = spec(init_state=0), spec(init_state=1)
     part = tmp_path / "v" / ".partial"
@@ -216,18 +217,34 @@ def test_sweeps_remove_only_unfinished_recordings_nobody_is_writing(tmp_path):
     assert [p.name for p in part.iterdir()] == [f"{stem(other)}.mp4"]
     assert (tmp_path / "v" / video_name(mine, False)).exists()
     sweep_partials(tmp_path / "v", [other])
-    assert not part.exists() and (tmp_path / "v").exists()
+    assert part.is_dir() and not list(part.iterdir())
 
-    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
-                          capture_output=True, text=True, check=True).stdout.strip()
     node = tmp_path / "node"
-    names = [f"bench-videos-{dead}-3", f"bench-videos-{os.getppid()}-0",
-             f"bench-videos-{os.getpid()}-1", "bench-videos-x-1", "other-1-2"]
-    for n in names:
-        (node / n / ".partial").mkdir(parents=True)
-        (node / n / ".partial" / "a.mp4").write_bytes(b"x")
-    sweep_stale_node_dirs(node)
-    assert sorted(p.name for p in node.iterdir()) == sorted(names[1:])
+    node.mkdir()
+    # another process's actor folder, alive (it holds its lock) until told to exit
+    live = subprocess.Popen(
+        [sys.executable, "-c", "import sys, pathlib; from bench.video import NodeFolder; "
+         f"f = NodeFolder({str(node)!r}, 0); pathlib.Path(f.path, '.partial').mkdir(parents=True); "
+         "print(f.path, flush=True); sys.stdin.read()"],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, cwd=Path(__file__).parents[1])
+    live_path = live.stdout.readline().strip()
+    dead = subprocess.run(
+        [sys.executable, "-c", "import pathlib; from bench.video import NodeFolder; "
+         f"f = NodeFolder({str(node)!r}, 1); pathlib.Path(f.path, '.partial', 'a.mp4').parent.mkdir(parents=True); "
+         "pathlib.Path(f.path, '.partial', 'a.mp4').write_bytes(b'x'); print(f.path)"],
+        capture_output=True, text=True, check=True, cwd=Path(__file__).parents[1]).stdout.strip()
+    (node / "other-1-2").mkdir()
+    me = NodeFolder(str(node), 2)
+    assert Path(dead).is_dir() and Path(dead + ".lock").exists()
+    me.sweep()
+    assert not Path(dead).exists() and not Path(dead + ".lock").exists()
+    assert Path(live_path, ".partial").is_dir() and (node / "other-1-2").is_dir()
+    live.communicate("")  # it exits: its lock is free, and the next sweep removes its folder
+    me.sweep()
+    assert sorted(p.name for p in node.iterdir()) == sorted(["other-1-2",
+                                                             Path(me.path).name + ".lock"])
+    me.remove()
+    assert [p.name for p in node.iterdir()] == ["other-1-2"]
 
 
 class CountingRecorder:

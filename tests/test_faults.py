@@ -90,8 +90,9 @@ def test_a_killed_episodes_partial_video_does_not_outlive_the_run(tmp_path):
     assert p.returncode == 1 and "1 errored for good" in p.stderr, p.stderr
     rs = {r["init_state"]: r for r in rows(out)}
     assert rs["0"]["status"] == "error" and rs["1"]["status"] == "ok"
-    vids = sorted(v.name for v in (out / "videos").iterdir())
-    assert len(vids) == 1 and "_init01_" in vids[0] and vids[0].endswith(".mp4"), vids
+    vids = sorted(v.name for v in (out / "videos").glob("*.mp4"))
+    assert len(vids) == 1 and "_init01_" in vids[0], vids
+    assert not list((out / "videos" / ".partial").iterdir())
 
 
 def test_an_episode_that_kills_its_batch_is_retried_alone(tmp_path):

@@ -90,7 +90,7 @@ def test_ray_executor_matches_local_and_resumes(tmp_path, ray_cluster):
         assert len(fa) == 2 + 6 and len(fa) == len(fb)
         assert all((x == y).all() for x, y in zip(fa, fb))
     assert not list((tmp_path / "ray" / "videos" / ".partial").iterdir())
-    assert set(scratch.glob("bench-videos-*")) == before
+    assert not set(scratch.glob("bench-videos-*")) - before  # folders and their locks
     # Resume: the same command finds everything done.
     p = run_bench(*common, "--out", str(tmp_path / "ray"), "--executor", "ray",
                   "--ray-address", ray_cluster, check=True)
@@ -238,8 +238,9 @@ def test_a_batch_streams_its_rows_so_a_lost_actor_costs_only_the_running(tmp_pat
                   "--envs-per-worker", "2", "--video", "--out", str(out), "--executor", "ray",
                   "--ray-address", ray_cluster, timeout=600)
     assert p.returncode == 0, p.stderr
-    assert set(scratch.glob("bench-videos-*")) == before
-    assert len(list((out / "videos").glob("*.mp4"))) == 2 and not (out / "videos" / ".partial").exists()
+    assert not set(scratch.glob("bench-videos-*")) - before  # the dead actor's too
+    assert len(list((out / "videos").glob("*.mp4"))) == 2
+    assert not list((out / "videos" / ".partial").iterdir())
     rs = {r["init_state"]: r for r in rows(out)}
     assert rs["1"]["attempt"] == "1" and rs["1"]["error"].startswith("invalid_action")
     assert rs["0"]["attempt"] == "2" and rs["0"]["status"] == "ok"
