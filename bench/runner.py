@@ -166,6 +166,9 @@ def run(cfg: RunConfig, opts: ExecOptions) -> Summary:
                 or (opts.retry_errors and done[s.episode_key]["status"] != "ok")]
         summary = Summary(planned=len(mine), skipped=len(mine) - len(todo))
         if not todo:
+            from bench.video import sweep_partials
+
+            sweep_partials(rd.path / "videos", mine)  # what a start killed outright left
             rd.announce()
             return summary
         backend = os.environ.get("MUJOCO_GL", "")

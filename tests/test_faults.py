@@ -93,6 +93,15 @@ def test_a_killed_episodes_partial_video_does_not_outlive_the_run(tmp_path):
     vids = sorted(v.name for v in (out / "videos").glob("*.mp4"))
     assert len(vids) == 1 and "_init01_" in vids[0], vids
     assert not list((out / "videos" / ".partial").iterdir())
+    # as if a start had been killed outright (no clean-up) mid-way through init state 0: a
+    # resume with nothing left to run removes what it left
+    stem = vids[0].replace("_init01_", "_init00_").rsplit("_", 2)[0]
+    stem += "_" + next(r["episode_key"][:8] for r in rows(out) if r["init_state"] == "0")
+    (out / "videos" / ".partial" / f"{stem}.mp4").write_bytes(b"half")
+    p = run_bench(*base(out, "tests.faulty:CrashOncePolicy", 2, "--retries", "0", "--video",
+                        "--policy-arg", f"marker_dir={tmp_path}"))
+    assert p.returncode == 0 and "2 already finished" in p.stderr, p.stderr
+    assert not list((out / "videos" / ".partial").iterdir())
 
 
 def test_an_episode_that_kills_its_batch_is_retried_alone(tmp_path):
