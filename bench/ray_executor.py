@@ -70,9 +70,9 @@ def _actor_classes(ray):
 
                 self.folder = NodeFolder(tempfile.gettempdir(), wid)
                 self.folder.sweep()  # what actors killed mid-episode on this node left
-            self.video_dir = self.folder.path if self.folder else None
             self.worker = Worker(args["policy"], args["policy_config"], args["protocol"],
-                                 self.video_dir, args.get("hard_reset", False),
+                                 self.folder.path if self.folder else None,
+                                 args.get("hard_reset", False),
                                  args.get("render_every_step", False), wid, policy=policy)
 
         def fingerprint(self):
@@ -124,7 +124,7 @@ def _actor_classes(ray):
 
             from bench.video import video_name
 
-            path = Path(self.video_dir) / video_name(spec, bool(int(row["success"])))
+            path = Path(self.folder.path) / video_name(spec, bool(int(row["success"])))
             try:
                 data = path.read_bytes()
                 path.unlink()

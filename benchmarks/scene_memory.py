@@ -13,19 +13,11 @@ assertions (the test is tests/test_env.py::test_a_closed_scene_is_freed_at_once_
 from __future__ import annotations
 
 import argparse
+import resource
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-
-def _status_mb() -> tuple[int, int]:
-    d = {}
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith(("VmRSS:", "VmHWM:")):
-                d[line.split(":")[0]] = int(line.split()[1]) // 1024
-    return d["VmRSS"], d["VmHWM"]
 
 
 def main() -> None:
@@ -52,8 +44,9 @@ def main() -> None:
         row = next(w.iter_batch([(spec, 1)]))
         if row["status"] != "ok":
             raise SystemExit(f"task {spec.task_id}: {row['error']}")
-        rss, peak = _status_mb()
-        print(f"| {spec.task_id} | {row['steps']} | {rss} | {peak} |", flush=True)
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KB
+        print(f"| {spec.task_id} | {row['steps']} | {int(row['rss_mb'])} | {int(peak)} |",
+              flush=True)
     w.close()
 
 
