@@ -3,139 +3,22 @@
 from __future__ import annotations
 
 import argparse
-import collections
 import dataclasses
 import math
 import os
 import re
 import sys
 
-from bench.errors import BenchError
-from bench.spec import short_hash
-
-
-def parse_value(v: str):
-    low = v.lower()
-    if low in ("true", "false"):
-        return low == "true"
-    for cast in (int, float):
-        try:
-            return cast(v)
-        except ValueError:
-            pass
-    return v
-
-
-class Malformed(BenchError):
-    """Not key=value[,key=value...] (a caller may say what the keys are)."""
-
-
-def parse_kv(text: str, what: str) -> dict:
-    out = {}
-    for part in filter(None, text.split(",")):
-        k, sep, v = part.partition("=")
-        if not sep or not k.strip():
-            raise Malformed(f"Malformed {what} {text!r}: expected key=value[,key=value...]")
-        if k.strip() in out:
-            raise BenchError(f"{what} {text!r} gives {k.strip()} twice; give it once")
-        out[k.strip()] = parse_value(v.strip())
-    return out
-
-
-def parse_perturb(text: str) -> tuple[str, dict]:
-    from perturbations import PERTURBATIONS
-
-    name, _, rest = text.partition(":")
-    cls = PERTURBATIONS.get(name.strip())
-    try:
-        params = parse_kv(rest, f"--perturb {name}")
-    except Malformed:
-        raise BenchError(f"Malformed --perturb {text!r}: expected {name}:key=value[,key=value]; "
-                         f"valid keys for {name}: {', '.join(sorted(cls.params_schema))}") from None
-    cls(**params)
-    return name.strip(), params
-
-
-#: the most integers one list option may name (a sweep's tasks, seeds or levels are far fewer)
-MAX_LIST = 100_000
-
-
-def int_list(text: str, what: str) -> tuple[int, ...]:
-    try:
-        out = []
-        for part in text.split(","):
-            if "-" in part.strip()[1:]:
-                a, b = (int(x) for x in part.split("-", 1))
-                if a > b:
-                    raise BenchError(f"{what}: the range {part.strip()!r} is empty; write it low-high")
-                if b - a + 1 + len(out) > MAX_LIST:
-                    raise BenchError(f"{what} names more than {MAX_LIST:,} values ({part.strip()!r});"
-                                     " give the ones you mean")
-                out.extend(range(a, b + 1))
-            else:
-                out.append(int(part))
-    except ValueError:
-        raise BenchError(f"{what} must be comma-separated integers (or ranges a-b), got {text!r}") from None
-    dup = sorted(x for x, n in collections.Counter(out).items() if n > 1)
-    if dup:
-        raise BenchError(f"{what} lists {', '.join(map(str, dup))} more than once: {text!r}")
-    return tuple(out)
-
-
-def policy_config(pcls, name: str, policy_args: list[str], flags: dict) -> dict:
-    """The policy's keyword arguments from --policy-arg K=V (each key once) and the flags that
-    name one (--checkpoint, ...); a key its constructor does not take is refused here, before a
-    run dir is opened or a worker started, with the keys it does take."""
-    import inspect
-
-    conf, where = {}, {}
-    for kv in policy_args:
-        for k, v in parse_kv(kv, "--policy-arg").items():
-            if k in conf:
-                raise BenchError(f"--policy-arg {k} is given twice ({where[k]} and {kv!r}); "
-                                 "give it once")
-            conf[k], where[k] = v, repr(kv)
-    for flag, v in flags.items():
-        if v is None or v == "":
-            continue
-        if flag in conf:
-            raise BenchError(f"--{flag} and --policy-arg {flag}= both set {flag}; give one")
-        conf[flag], where[flag] = v, f"--{flag}"
-    keys = getattr(pcls, "config_keys", lambda: None)()
-    if keys is not None:
-        takes = sorted(keys)
-    else:
-        try:
-            params = inspect.signature(pcls).parameters
-        except (TypeError, ValueError):  # no signature to read: the constructor has the last word
-            return conf
-        if any(p.kind is p.VAR_KEYWORD for p in params.values()):
-            return conf
-        takes = [k for k, p in params.items()
-                 if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
-    bad = [k for k in conf if k not in takes]
-    if bad:
-        what = where[bad[0]] if where[bad[0]].startswith("--") else f"--policy-arg {bad[0]}"
-        raise BenchError(f"{what}: policy {name!r} takes no {bad[0]!r}; it takes "
-                         + (", ".join(takes) if takes else "no arguments"))
-    try:  # values, as far as the class can tell without loading anything
-        getattr(pcls, "check_config", lambda c: None)(conf)
-    except (TypeError, ValueError) as e:
-        raise BenchError(f"Bad config for policy {name!r}: {e}") from None
-    return conf
+from bench.core.errors import BenchError
+from bench.core.parsing import Parser, int_list, policy_config
+from perturbations import parse_perturb
+from bench.core.spec import short_hash
 
 
 def policy_names_help() -> str:
     from policies import POLICIES
 
     return ", ".join(POLICIES.names())
-
-
-class Parser(argparse.ArgumentParser):
-    """argparse's errors in one line (what was wrong, where to look), not a usage block."""
-
-    def error(self, message: str):
-        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -236,10 +119,10 @@ def liberoplus_extra(a, suite: str | None = None) -> dict:
         # as --suite takes them (libero_long is libero_10), and only the four that LIBERO-Plus
         # perturbs. Every value accepted before this was already in this form, so no run's
         # config (and default --out) changes; the sweep keeps its names as given.
-        from bench.liberoplus import PLUS_SUITES
-        from bench.suites import canonical_suite
+        from bench.core.vocab import PLUS_SUITES
+        from bench.core.vocab import canonical_suite
 
-        from bench.suites import LIBERO_SUITES
+        from bench.core.vocab import LIBERO_SUITES
 
         names = [canonical_suite(x.strip()) for x in out["task_suites"].split(",") if x.strip()]
         # libero_plus perturbs its four suites; the sweep runs its levels on any LIBERO suite
@@ -264,7 +147,7 @@ def liberoplus_extra(a, suite: str | None = None) -> dict:
     if out.get("liberoplus_assets") and not os.path.isdir(
             os.path.expanduser(out["liberoplus_assets"])):
         # `list` never builds the scenes that read it, and `run` would find out mid-plan
-        from bench.liberoplus_assets import WHAT_DIR_IS
+        from bench.sim.liberoplus_assets import WHAT_DIR_IS
 
         raise BenchError(f"--liberoplus-assets {out['liberoplus_assets']}: not a directory; "
                          f"{WHAT_DIR_IS}")
@@ -272,9 +155,9 @@ def liberoplus_extra(a, suite: str | None = None) -> dict:
 
 
 def cmd_run(a) -> int:
-    from bench.plan import RunConfig
-    from bench.runner import ExecOptions, run
-    from bench.suites import canonical_suite, get_protocol
+    from bench.core.config import RunConfig
+    from bench.execution.runner import ExecOptions, run
+    from bench.core.vocab import canonical_suite, get_protocol
     from policies import policy_class
 
     pcls = policy_class(a.policy)
@@ -359,7 +242,7 @@ def cmd_run(a) -> int:
 
 
 def cmd_report(a) -> int:
-    from bench import report
+    from bench.reporting import report
 
     print(report.render(a.paths, fmt=a.format, detail=a.detail, compare=a.compare,
                         reference=a.reference))
@@ -384,10 +267,10 @@ def cmd_list(a) -> int:
         for n in PERTURBATIONS.names():
             print(f"  {n:12s} keys: {', '.join(sorted(PERTURBATIONS.get(n).params_schema))}")
     if a.suite:
-        from bench.listing import list_suite
+        from bench.reporting.listing import list_suite
 
         tasks = int_list(a.tasks, "--tasks") if a.tasks else None
-        from bench.suites import canonical_suite
+        from bench.core.vocab import canonical_suite
 
         print(list_suite(a.suite, liberoplus_extra(a, canonical_suite(a.suite)), tasks))
     return 0

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.errors import BenchError
+from bench.core.errors import BenchError
 
 DEFAULT_ROWS = (("camera", {}), ("robot", {}), ("language", {}), ("light", {}), ("background", {}),
                 ("noise", {"kind": "motion_blur"}), ("layout", {}))
@@ -90,8 +90,9 @@ def render_sheet(suite: str, task: int, rows=None, cell: int = 128, seed: int = 
                  init_state: int = 0, wait_steps: int = 10, levels=(1, 2, 3, 4, 5),
                  lines: int = 5, progress=None) -> np.ndarray:
     """The contact sheet as an RGB uint8 array. ``rows``: [(name, params), ...]."""
-    from bench.env import LiberoEnv
-    from bench.suites import NOOP_ACTION, load_init_states, suite_tasks
+    from bench.sim.env import LiberoEnv
+    from bench.core.vocab import NOOP_ACTION
+    from bench.sim.libero import load_init_states, suite_tasks
     from perturbations import PERTURBATIONS
 
     tasks = suite_tasks(suite)
@@ -174,9 +175,9 @@ def cmd_preview(a) -> int:
 
     import cv2
 
-    from bench.cli import parse_perturb
-    from bench.render import setup_gl
-    from bench.suites import canonical_suite
+    from perturbations import parse_perturb
+    from bench.sim.render import setup_gl
+    from bench.core.vocab import canonical_suite
 
     out = Path(a.out)  # checked before minutes of rendering, not after
     if out.suffix.lower() not in (".png", ".jpg", ".jpeg"):
@@ -194,7 +195,7 @@ def cmd_preview(a) -> int:
         raise BenchError(f"--wait-steps must be >= 0, got {a.wait_steps}")
     if not 0 <= a.seed < 2 ** 32:  # what numpy's and MuJoCo's seeding take
         raise BenchError(f"--seed must be in 0..{2 ** 32 - 1}, got {a.seed}")
-    from bench.suites import LIBERO_SUITES
+    from bench.core.vocab import LIBERO_SUITES
 
     if canonical_suite(a.suite) not in LIBERO_SUITES + ("libero_plus", "libero_plus_sweep"):
         raise BenchError(f"--suite {a.suite!r} is not a LIBERO suite; choose from "
@@ -205,7 +206,7 @@ def cmd_preview(a) -> int:
                          "(libero_spatial, ...) with --perturb")
     rows = [parse_perturb(p) for p in a.perturb] or None
     setup_gl()
-    from bench.errors import EpisodeError
+    from bench.core.errors import EpisodeError
 
     try:
         sheet = render_sheet(canonical_suite(a.suite), a.task, rows, cell=a.cell, seed=a.seed,

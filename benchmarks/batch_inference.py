@@ -2,7 +2,7 @@
 
     python benchmarks/batch_inference.py [--ks 1,2,4] [--call-ms 360] [--episodes 8]
 
-A WAM's cost comes per call: Fast-WAM takes ~360 ms per chunk on an H100 (../shared/PROTOCOL.md)
+A WAM's cost comes per call: Fast-WAM takes ~360 ms per chunk on an H100 (docs/protocol.md)
 while the worker's CPU waits. A worker that steps K envs in lockstep asks for K chunks in one
 call, so it pays that cost once per K. This script runs the same episodes (libero_spatial task
 0, the fastwam protocol: 30 wait steps, replan every 10) at each K, each in its own process, and

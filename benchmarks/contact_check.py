@@ -31,11 +31,12 @@ def main() -> None:
 
     from robosuite.environments.base import MujocoEnv
 
-    from bench.env import LiberoEnv
-    from bench.episode import run_episode
-    from bench.render import setup_gl
-    from bench.spec import EpisodeSpec
-    from bench.suites import PROTOCOLS, load_init_states, suite_tasks
+    from bench.sim.env import LiberoEnv
+    from bench.execution.episode import run_episode
+    from bench.sim.render import setup_gl
+    from bench.core.spec import EpisodeSpec
+    from bench.core.vocab import PROTOCOLS
+    from bench.sim.libero import load_init_states, suite_tasks
     from policies.scripted import ScriptedPolicy
 
     setup_gl()

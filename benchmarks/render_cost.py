@@ -32,9 +32,9 @@ def main() -> None:
 
     import mujoco
 
-    from bench.env import LiberoEnv
-    from bench.render import setup_gl
-    from bench.suites import load_init_states, suite_tasks
+    from bench.sim.env import LiberoEnv
+    from bench.sim.render import setup_gl
+    from bench.sim.libero import load_init_states, suite_tasks
 
     backend = setup_gl()
     t = suite_tasks(a.suite)[a.task]

@@ -27,9 +27,10 @@ def main() -> None:
     ap.add_argument("--image-size", type=int, default=128)
     a = ap.parse_args()
 
-    from bench.plan import RunConfig, plan
-    from bench.render import gl_info, setup_gl
-    from bench.worker import Worker
+    from bench.core.config import RunConfig
+    from bench.suites.libero import plan
+    from bench.sim.render import gl_info, setup_gl
+    from bench.execution.worker import Worker
 
     setup_gl()
     gl_info()  # as a worker does before its first scene (it reports its GL implementation)

@@ -14,7 +14,7 @@ the SHA-1 of both camera images at every query is compared too, so "identical" c
 the policy saw, not only what it did. The standard side uses robosuite's own step (Python OSC
 controller); the harness uses `bench.fast_step`, which is bit-identical to it.
 The `workers` scenario compares `--workers 1` with `--workers 2` as the executor runs them, each
-twice, in the order 1, 2, 2, 1 (this VM's speed drifts by 10-20% over minutes; the order cancels
+twice, in the order 1, 2, 2, 1 (a shared machine's speed can drift by 10-20% over minutes; the order cancels
 a steady drift). `workers_one_thread` does the same with one render thread per process on both
 sides (llvmpipe's threads otherwise let a lone worker use part of the second core), and
 `workers_state` with an image-free policy. Before and after each of these rows it measures
@@ -75,7 +75,8 @@ VisionScripted = _vision_scripted()
 
 
 def specs_for(scn: dict):
-    from bench.plan import RunConfig, plan
+    from bench.core.config import RunConfig
+    from bench.suites.libero import plan
 
     cfg = RunConfig(**scn["config"])
     return cfg, plan(cfg)
@@ -83,10 +84,10 @@ def specs_for(scn: dict):
 
 def standard(scn: dict) -> dict:
     """The standard loop: env per task/variant, hard reset per episode, render every step."""
-    from bench.env import LiberoEnv
-    from bench.episode import run_episode
-    from bench.render import setup_gl
-    from bench.worker import Worker
+    from bench.sim.env import LiberoEnv
+    from bench.execution.episode import run_episode
+    from bench.sim.render import setup_gl
+    from bench.execution.worker import Worker
 
     setup_gl()
     cfg, specs = specs_for(scn)
@@ -109,8 +110,8 @@ def standard(scn: dict) -> dict:
 
 
 def harness(scn: dict) -> dict:
-    from bench.results import read_rows
-    from bench.runner import ExecOptions, run
+    from bench.execution.rundir import read_rows
+    from bench.execution.runner import ExecOptions, run
 
     cfg, specs = specs_for(scn)
     with tempfile.TemporaryDirectory() as d:

@@ -15,7 +15,7 @@ import re
 import tempfile
 from pathlib import Path
 
-from bench.errors import BenchError
+from bench.core.errors import BenchError
 
 #: fixture types that are the workspace surface objects are placed on
 WORKSPACE_TYPES = ("table", "floor", "kitchen_table", "living_room_table", "study_table",
@@ -24,7 +24,7 @@ PARK_REGION = "bench_distractor_{i}_region"
 
 
 def cache_dir() -> Path:
-    from bench.suites import cache_home
+    from bench.sim.libero import cache_home
 
     return cache_home() / "bddl"
 

@@ -10,7 +10,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from bench.errors import BenchError
+from bench.core.errors import BenchError
 
 LEVELS = (1, 2, 3, 4, 5)
 DEFAULT_LEVEL = 3

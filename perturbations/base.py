@@ -25,7 +25,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from bench.errors import BenchError
+from bench.core.errors import BenchError
 
 
 class Perturbation:

@@ -65,7 +65,7 @@ def scene_type(bddl_file: str) -> str:
     m = re.search(r"\(problem\s+(\S+?)\)", text, re.IGNORECASE)
     name = (m.group(1) if m else "").lower()
     if name.startswith("bench_plus_"):  # an assets.zip scene (bench.liberoplus_assets.prepare)
-        from bench.liberoplus_assets import SIDECAR
+        from bench.sim.liberoplus_assets import SIDECAR
 
         try:  # its own class name says nothing: the sidecar names the LIBERO base class
             desc = json.loads((Path(bddl_file).parent / SIDECAR).read_text(encoding="utf-8"))

@@ -45,7 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.errors import BenchError, EpisodeError
+from bench.core.errors import BenchError, EpisodeError
 from perturbations._util import get_float, get_int, get_level, name_of, qaxis, qmul
 from perturbations.base import Perturbation
 

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from bench.errors import BenchError, DependencyNotInstalled
+from bench.core.errors import BenchError, DependencyNotInstalled
 from policies.wam import WamPolicy
 
 INSTALL = "git clone https://github.com/hustvl/DreamWAM && cd DreamWAM && pip install -e ."

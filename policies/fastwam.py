@@ -25,7 +25,7 @@ from __future__ import annotations
 import inspect
 from pathlib import Path
 
-from bench.errors import BenchError, DependencyNotInstalled
+from bench.core.errors import BenchError, DependencyNotInstalled
 from policies.wam import WamPolicy
 
 INSTALL = ("git clone https://github.com/yuantianyuan01/FastWAM && cd FastWAM && pip install -e . "

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from bench.errors import BenchError, EpisodeError, RunStopped
+from bench.core.errors import BenchError, EpisodeError, RunStopped
 from policies import codec
 from policies.base import EpisodeInfo, Policy
 from policies.wam import proprio_state

@@ -34,7 +34,7 @@ import traceback
 
 import numpy as np
 
-from bench.errors import BenchError, RunStopped
+from bench.core.errors import BenchError, RunStopped
 from policies import codec
 from policies.base import EpisodeInfo
 from policies.wam import axisangle2quat
@@ -158,7 +158,7 @@ class PolicyServer:
         self.max_frame = int(max_frame_bytes)
         self.need_images = bool(getattr(policy, "needs_images", True))
         self.batcher = Batcher(policy, max_batch, max_wait_ms)
-        from bench.worker import policy_identity
+        from bench.core.provenance import policy_identity
 
         # the policy's metadata with a fingerprint of every file it loaded, and its seed: a
         # client's run dir keeps this frame, so a retrained checkpoint served at the same path,
@@ -247,7 +247,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_serve(a) -> int:
-    from bench.cli import policy_config
+    from bench.core.parsing import policy_config
     from policies import make_policy, policy_class
 
     if a.max_batch < 1 or not 0 <= a.max_wait_ms < float("inf") or a.max_frame_bytes < 1024:
@@ -262,7 +262,7 @@ def cmd_serve(a) -> int:
     if a.host not in ("127.0.0.1", "localhost", "::1") and not api_key:
         print(f"warning: serving on {a.host} without an API key", file=sys.stderr)
     policy = make_policy(a.policy, config)
-    from bench.suites import get_protocol
+    from bench.core.vocab import get_protocol
 
     seed = a.seed if a.seed is not None else get_protocol(policy.protocol).seed
     policy.reset(EpisodeInfo("serve", "", 0, "", seed, 0))  # one stream for the server's life
@@ -289,7 +289,7 @@ def register_cli(subparsers, commands: dict) -> None:
 
 
 def main(argv=None) -> int:
-    from bench.cli import Parser
+    from bench.core.parsing import Parser
 
     p = Parser(prog="bench serve", description=__doc__.split("\n")[0])
     add_arguments(p)

@@ -39,7 +39,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from bench.errors import BenchError, DependencyNotInstalled
+from bench.core.errors import BenchError, DependencyNotInstalled
 from policies.base import EpisodeInfo, Policy
 
 PROMPT_TEMPLATE = ("A video recorded from a robot's point of view executing the following "

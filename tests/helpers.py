@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED = ROOT.parent / "shared"
+FIXTURES = ROOT / "tests" / "fixtures"
 # Small, fast episodes on the real simulator.
 FAST = ["--image-size", "64", "--max-steps", "6", "--wait-steps", "2", "--quiet"]
 
@@ -57,3 +57,35 @@ def assert_all_ok_with_init0_retried(run_dir, n: int) -> None:
     assert sorted(int(r["init_state"]) for r in rs) == list(range(n))
     assert all(r["status"] == "ok" for r in rs)
     assert [r["attempt"] for r in rs if r["init_state"] == "0"] == ["2"]
+
+
+def official_classification() -> dict:
+    """Upstream LIBERO-Plus's task_classification.json, rebuilt byte for byte from the compact
+    fixture and the variant names of the installed task list (its sha256 is checked)."""
+    import hashlib
+    import json
+
+    from bench.suites import liberoplus as lp
+
+    compact = json.loads((FIXTURES / "liberoplus" / "classification.json").read_text())
+    names: dict[str, list[str]] = {}
+    for v in lp.variants():
+        names.setdefault(v["task_suite"], []).append(v["name"])
+    out = {}
+    for suite, codes in compact["suites"].items():
+        assert len(codes) == 2 * len(names[suite]), suite
+        out[suite] = [{"id": i + 1, "name": name,
+                       "category": compact["categories"][codes[2 * i]],
+                       "difficulty_level": int(codes[2 * i + 1]) or None}
+                      for i, name in enumerate(names[suite])]
+    digest = hashlib.sha256(json.dumps(out, indent=2).encode()).hexdigest()
+    assert digest == compact["sha256"], "the rebuilt classification is not upstream's file"
+    return out
+
+
+def write_official_classification(path: Path) -> Path:
+    """The rebuilt upstream file at ``path`` (what a user passes as --classification)."""
+    import json
+
+    path.write_text(json.dumps(official_classification(), indent=2))
+    return path

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from bench.results import COLUMNS
+from bench.execution.rundir import COLUMNS
 from tests.helpers import FAST, ROOT, as_unprivileged, bench_cmd, rows, run_bench, wait_for_rows
 
 pytestmark = pytest.mark.sim
@@ -298,7 +298,7 @@ def test_a_video_that_cannot_be_written_flags_the_row_and_keeps_its_outcome(tmp_
         (out / "videos" / ".partial").chmod(0o755)
     assert p.returncode == 0, p.stderr
     assert "not saved: OpenCV cannot open" in p.stderr and "Traceback" not in p.stderr
-    from bench.results import read_rows
+    from bench.execution.rundir import read_rows
     by_shard = {r["episode_key"]: r for f in out.glob("episodes.shard*.csv") for r in read_rows(f)}
     assert len(by_shard) == 2 and all(r["status"] == "ok" for r in by_shard.values())
     flagged = [r for r in by_shard.values() if "video_lost" in r["flags"].split(";")]
@@ -411,10 +411,9 @@ def test_empty_out_and_empty_plans_are_refused(tmp_path):
     finished run of nothing."""
     p = run_bench("run", "--policy", "noop", "--suite", "libero_spatial", "--out", "")
     assert p.returncode == 2 and "--out is empty" in p.stderr and "Traceback" not in p.stderr
-    from tests.helpers import SHARED
+    from tests.helpers import official_classification
 
-    levels = json.loads((SHARED / "fixtures" / "liberoplus" / "task_classification.json")
-                        .read_text())
+    levels = official_classification()
     for entries in levels.values():  # every variant at level 1: --difficulty 2 keeps none
         for e in entries:
             e["difficulty_level"] = 1

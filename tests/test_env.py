@@ -3,14 +3,14 @@
 import numpy as np
 import pytest
 
-from bench.errors import EpisodeError
+from bench.core.errors import EpisodeError
 
 pytestmark = pytest.mark.sim
 
 
 @pytest.fixture(scope="module")
 def init_states(spatial_task0):
-    from bench.suites import load_init_states
+    from bench.sim.libero import load_init_states
 
     return load_init_states(spatial_task0.init_states_file)
 
@@ -67,8 +67,8 @@ def test_steps_render_nothing(libero_env, init_states):
 def test_soft_reset_matches_hard_reset(task_id):
     """Cheap reset keeps outcomes: a fixed action sequence gives the same trajectory, on the first
     episode of a fresh env and after a previous one."""
-    from bench.env import LiberoEnv
-    from bench.suites import load_init_states, suite_tasks
+    from bench.sim.env import LiberoEnv
+    from bench.sim.libero import load_init_states, suite_tasks
 
     task = suite_tasks("libero_spatial")[task_id]
     init = load_init_states(task.init_states_file)
@@ -93,8 +93,8 @@ def test_a_lit_stove_does_not_drift_its_burners_visibility_across_soft_resets():
     """robosuite hides a site at reset by negating its alpha; LIBERO shows a lit burner with
     1 - alpha. Without restoring site_rgba, each soft reset after the stove was lit pushed the
     burner's alpha one further from a fresh scene's (-1, then -2, ...); a hard reset rebuilds it."""
-    from bench.env import LiberoEnv
-    from bench.suites import load_init_states, suite_tasks
+    from bench.sim.env import LiberoEnv
+    from bench.sim.libero import load_init_states, suite_tasks
 
     task = suite_tasks("libero_goal")[7]  # "turn on the stove"
     init = load_init_states(task.init_states_file)
@@ -115,8 +115,8 @@ def test_a_lit_stove_does_not_drift_its_burners_visibility_across_soft_resets():
 
 def test_two_envs_in_one_process_render_their_own_scene(libero_env, init_states):
     """robosuite renders into the last-made-current GL context; the wrapper makes its own current."""
-    from bench.env import LiberoEnv
-    from bench.suites import load_init_states, suite_tasks
+    from bench.sim.env import LiberoEnv
+    from bench.sim.libero import load_init_states, suite_tasks
 
     libero_env.reset(seed=0, options={"init_state": init_states[0]})
     alone = libero_env.images()["agentview"]
@@ -135,7 +135,7 @@ def test_two_envs_in_one_process_render_their_own_scene(libero_env, init_states)
 
 def test_robot_liberoplus_mode_survives_a_hard_reset(spatial_task0, init_states):
     """A hard reset rebuilds the robot from its config: the perturbation must reach both."""
-    from bench.env import LiberoEnv
+    from bench.sim.env import LiberoEnv
     from perturbations.robot import RobotPerturbation
 
     p = RobotPerturbation(index=250, mode="liberoplus")
@@ -183,8 +183,8 @@ def test_observations_sample_at_upstreams_substep(libero_env, init_states):
 def test_fixtures_vary_by_episode_and_follow_the_fixture_seed():
     """libero_spatial task 4's cabinet: LIBERO re-samples it on every reset from the global RNG,
     so upstream's episodes each get their own pose; the harness seeds it per episode."""
-    from bench.env import LiberoEnv
-    from bench.suites import load_init_states, suite_tasks
+    from bench.sim.env import LiberoEnv
+    from bench.sim.libero import load_init_states, suite_tasks
 
     task = suite_tasks("libero_spatial")[4]
     init = load_init_states(task.init_states_file)
@@ -227,10 +227,10 @@ def test_fixtures_vary_by_episode_and_follow_the_fixture_seed():
 
 _FREED = r"""
 import resource, sys, weakref
-from bench.render import setup_gl
+from bench.sim.render import setup_gl
 setup_gl()
-from bench.env import LiberoEnv
-from bench.suites import load_init_states, suite_tasks
+from bench.sim.env import LiberoEnv
+from bench.sim.libero import load_init_states, suite_tasks
 task = suite_tasks("libero_goal")[2]
 init = load_init_states(task.init_states_file)
 sims = []

@@ -5,9 +5,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bench.episode import check_chunk, run_episode
-from bench.errors import EpisodeError
-from bench.spec import EpisodeSpec
+from bench.execution.episode import check_chunk, run_episode
+from bench.core.errors import EpisodeError
+from bench.core.spec import EpisodeSpec
 from policies.base import Policy
 
 
@@ -155,7 +155,7 @@ def test_policy_exception_is_tagged():
 
 @pytest.mark.sim
 def test_real_env_counts_steps_and_renders_only_at_queries(libero_env, spatial_task0):
-    from bench.suites import load_init_states
+    from bench.sim.libero import load_init_states
 
     init = load_init_states(spatial_task0.init_states_file)[0]
     pol = CountingPolicy()
@@ -170,7 +170,7 @@ def test_real_env_counts_steps_and_renders_only_at_queries(libero_env, spatial_t
 def test_the_recorder_never_raises_and_says_what_it_lost(tmp_path):
     """Real OpenCV writer: a frame of another size is lost, not dropped unseen; a finished video
     replaces an earlier attempt's video of the other outcome; nothing partial is left."""
-    from bench.video import Recorder
+    from bench.sim.video import Recorder
 
     s = spec(wait_steps=0)
     frame = {"agentview": np.zeros((32, 32, 3), np.uint8), "wrist": np.zeros((32, 32, 3), np.uint8)}
@@ -205,7 +205,7 @@ def test_sweeps_remove_only_unfinished_recordings_nobody_is_writing(tmp_path):
     import subprocess
     import sys
 
-    from bench.video import NodeFolder, stem, sweep_partials, video_name
+    from bench.sim.video import NodeFolder, stem, sweep_partials, video_name
 
     mine, other = spec(init_state=0), spec(init_state=1)
     part = tmp_path / "v" / ".partial"
@@ -271,8 +271,9 @@ def test_a_batch_of_more_episodes_than_the_scene_cache_keeps_every_env_alive():
     episode ends, whoever calls it (the scene LRU holds one scene per slot)."""
     import dataclasses
 
-    from bench.plan import RunConfig, plan
-    from bench.worker import MAX_SCENES, Worker
+    from bench.core.config import RunConfig
+    from bench.suites.libero import plan
+    from bench.execution.worker import MAX_SCENES, Worker
 
     specs = plan(RunConfig(policy="random", suite="libero_goal", tasks=(2,),
                            episodes_per_task=MAX_SCENES + 1, max_steps=4, image_size=64))

@@ -37,9 +37,9 @@ def assert_same_step(a, b, ra, rb, where):
 def test_fast_step_is_bit_identical_to_robosuite(suite, task):
     """Two episodes (soft reset in between), stock robosuite step vs FastStepper, both fast and
     with robosuite's own control code (fast=False); whole mjData compared after every step."""
-    from bench.env import LiberoEnv
-    from bench.fast_step import FastStepper
-    from bench.suites import load_init_states, suite_tasks
+    from bench.sim.env import LiberoEnv
+    from bench.sim.fast_step import FastStepper
+    from bench.sim.libero import load_init_states, suite_tasks
 
     t = suite_tasks(suite)[task]
     init = load_init_states(t.init_states_file)
@@ -63,8 +63,8 @@ def test_fast_step_is_bit_identical_to_robosuite(suite, task):
 def test_on_demand_frames_are_the_standard_loops_frames(libero_env, spatial_task0):
     """The standard loop's images come from robosuite's camera observables, which sample after
     the 23rd of a control step's 25 substeps; the harness renders exactly there."""
-    from bench.env import LiberoEnv
-    from bench.suites import load_init_states
+    from bench.sim.env import LiberoEnv
+    from bench.sim.libero import load_init_states
 
     init = load_init_states(spatial_task0.init_states_file)
     std = LiberoEnv(spatial_task0.bddl_file, image_size=64, render_every_step=True)
@@ -95,7 +95,7 @@ def test_on_demand_frames_are_the_standard_loops_frames(libero_env, spatial_task
 
 
 def test_unsupported_controller_falls_back_with_a_reason(libero_env):
-    from bench.fast_step import unsupported_reason
+    from bench.sim.fast_step import unsupported_reason
 
     c = libero_env.robosuite_env.robots[0].controller
     assert unsupported_reason(libero_env.robosuite_env) is None
@@ -108,7 +108,7 @@ def test_unsupported_controller_falls_back_with_a_reason(libero_env):
 
 def test_a_scene_class_that_overrides_step_is_refused(libero_env):
     """The fast step replays BDDLBaseDomain.step; a subclass that changes it must not be bypassed."""
-    from bench.fast_step import FastStepper
+    from bench.sim.fast_step import FastStepper
 
     env = libero_env.robosuite_env
     cls = type(env)
@@ -128,10 +128,11 @@ def test_contact_check_answers_as_robosuite(libero_env, spatial_task0):
     fixtures and the gripper, with and without a second group, at every tenth check."""
     from robosuite.environments.base import MujocoEnv
 
-    from bench.episode import run_episode
-    from bench.fast_step import ContactCheck
-    from bench.spec import EpisodeSpec
-    from bench.suites import PROTOCOLS, load_init_states
+    from bench.execution.episode import run_episode
+    from bench.sim.fast_step import ContactCheck
+    from bench.core.spec import EpisodeSpec
+    from bench.core.vocab import PROTOCOLS
+    from bench.sim.libero import load_init_states
     from policies.scripted import ScriptedPolicy
 
     e = libero_env.robosuite_env

@@ -260,8 +260,8 @@ def test_second_run_on_same_dir_refuses_but_shards_share_it(tmp_path):
 
 
 def test_sim_instability_is_an_infra_error(libero_env, spatial_task0):
-    from bench.errors import EpisodeError
-    from bench.suites import load_init_states
+    from bench.core.errors import EpisodeError
+    from bench.sim.libero import load_init_states
 
     libero_env.reset(seed=0, options={"init_state": load_init_states(
         spatial_task0.init_states_file)[0]})
@@ -294,10 +294,11 @@ def test_a_row_left_in_a_dead_workers_pipe_counts(tmp_path):
     import collections
     import multiprocessing as mp
 
-    from bench.plan import RunConfig, plan
-    from bench.results import RunDir, read_rows
-    from bench.runner import ExecOptions, LocalExecutor, Progress, Summary
-    from bench.worker import base_row
+    from bench.core.config import RunConfig
+    from bench.suites.libero import plan
+    from bench.execution.rundir import RunDir, read_rows
+    from bench.execution.runner import ExecOptions, LocalExecutor, Progress, Summary
+    from bench.execution.worker import base_row
 
     cfg = RunConfig(policy="random", suite="libero_goal", tasks=(2,), episodes_per_task=1)
     spec = plan(cfg)[0]
@@ -329,8 +330,9 @@ def test_an_unreadable_init_state_file_is_the_episodes_error_not_a_dead_worker(t
     worker lives on, instead of dying with a traceback read as 'process died'."""
     import dataclasses
 
-    from bench.plan import RunConfig, plan
-    from bench.worker import Worker
+    from bench.core.config import RunConfig
+    from bench.suites.libero import plan
+    from bench.execution.worker import Worker
 
     bad = tmp_path / "task.pruned_init"
     bad.write_bytes(b"PK\x03\x04 not a whole zip")

@@ -9,7 +9,7 @@ import os
 
 import pytest
 
-from bench.render import claim_device, gpu_ids, gpu_models, least_loaded, spread_gpus
+from bench.sim.render import claim_device, gpu_ids, gpu_models, least_loaded, spread_gpus
 
 
 def driver_listing(root, models):
@@ -58,7 +58,7 @@ def test_this_machines_egl_is_asked(monkeypatch):
     named in CUDA_VISIBLE_DEVICES would make worker 1 ask robosuite for EGL device 1, which
     does not exist, so nothing is spread and the run renders as before. (On a machine whose
     EGL lists NVIDIA GPUs the split follows what it lists.)"""
-    from bench.render import egl_devices, local_gpu_split
+    from bench.sim.render import egl_devices, local_gpu_split
 
     devices = egl_devices()
     assert devices is not None and set(devices) <= {"n", "-"}, devices
@@ -74,9 +74,9 @@ def test_workers_are_spread_over_the_gpus_and_a_replacement_takes_the_free_one(
         tmp_path, monkeypatch, capsys):
     """Under a renderer that does not read CUDA_VISIBLE_DEVICES (here: the executor is told
     OSMesa), the real worker processes are each given one GPU of the pool."""
-    from bench.plan import RunConfig
-    from bench.results import RunDir
-    from bench.runner import ExecOptions, LocalExecutor, Summary
+    from bench.core.config import RunConfig
+    from bench.execution.rundir import RunDir
+    from bench.execution.runner import ExecOptions, LocalExecutor, Summary
 
     monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "4,6")
     monkeypatch.delenv("MUJOCO_EGL_DEVICE_ID", raising=False)
@@ -111,10 +111,10 @@ def test_workers_are_spread_over_the_gpus_and_a_replacement_takes_the_free_one(
 
 
 def test_no_spreading_without_several_gpus_or_for_ray(tmp_path, monkeypatch, capsys):
-    from bench.plan import RunConfig
-    from bench.ray_executor import RayExecutor
-    from bench.results import RunDir
-    from bench.runner import ExecOptions, LocalExecutor, Summary
+    from bench.core.config import RunConfig
+    from bench.execution.ray_executor import RayExecutor
+    from bench.execution.rundir import RunDir
+    from bench.execution.runner import ExecOptions, LocalExecutor, Summary
 
     cfg = RunConfig(policy="random", suite="libero_goal", tasks=(2,), episodes_per_task=1)
     rd = RunDir(tmp_path / "r")
@@ -181,7 +181,7 @@ def test_ray_env_actors_render_on_device_0_without_several_nvidia_egl_devices(tm
     """Stand-ins for a node's driver listing and EGL probe; whatever this machine has."""
     import tempfile
 
-    import bench.render as render
+    import bench.sim.render as render
 
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
     monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "")
@@ -205,7 +205,7 @@ def test_ray_env_actors_claim_the_nvidia_egl_devices(tmp_path, monkeypatch):
     H100s, and Mesa's software device between them in EGL's list."""
     import tempfile
 
-    import bench.render as render
+    import bench.sim.render as render
 
     monkeypatch.setattr(render, "gpu_ids", lambda environ=None, proc=None: ["0", "1"])
     monkeypatch.setattr(render, "gpu_models", lambda proc=None: ["NVIDIA H100"] * 2)

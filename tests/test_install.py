@@ -7,8 +7,8 @@ import sys
 
 import pytest
 
-from bench import render
-from bench.errors import DependencyNotInstalled
+from bench.sim import render
+from bench.core.errors import DependencyNotInstalled
 
 
 def test_import_bench_is_light():

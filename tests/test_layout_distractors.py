@@ -19,7 +19,8 @@ FAST = ["--image-size", "64", "--max-steps", "5", "--wait-steps", "2", "--quiet"
 
 
 def spec_of(perturb=(), seed=42):
-    from bench.plan import RunConfig, plan
+    from bench.core.config import RunConfig
+    from bench.suites.libero import plan
 
     return plan(RunConfig(policy="noop", suite="libero_spatial", tasks=(0,), episodes_per_task=1,
                           seeds=(seed,), perturb=perturb, max_steps=2, wait_steps=0,
@@ -28,7 +29,7 @@ def spec_of(perturb=(), seed=42):
 
 @pytest.fixture(scope="module")
 def worker():
-    from bench.worker import Worker
+    from bench.execution.worker import Worker
 
     w = Worker("noop", {}, "openpi")
     yield w
@@ -166,7 +167,7 @@ def test_bench_run_distractors_end_to_end(tmp_path):
 
 @sim
 def test_liberoplus_add_variant_runs_with_distractors(tmp_path):
-    from bench import liberoplus as lp
+    from bench.suites import liberoplus as lp
 
     out = tmp_path / "plus"
     run_bench("run", "--policy", "noop", "--suite", "libero_plus", "--task-suites",
@@ -182,7 +183,7 @@ def test_liberoplus_add_variant_runs_with_distractors(tmp_path):
 
 # --- without the simulator ------------------------------------------------------------------
 def test_params_and_sample():
-    from bench.errors import BenchError
+    from bench.core.errors import BenchError
     from perturbations.layout import LayoutPerturbation
 
     rng = np.random.default_rng
@@ -200,7 +201,7 @@ def test_params_and_sample():
 
 
 def test_scene_file_adds_only_objects(tmp_path, monkeypatch, spatial_task0):
-    from bench.errors import BenchError
+    from bench.core.errors import BenchError
     from perturbations._bddl import scene_objects, with_objects
     from perturbations.layout import POOL, LayoutPerturbation
 
@@ -234,7 +235,7 @@ def test_scene_file_adds_only_objects(tmp_path, monkeypatch, spatial_task0):
 def test_liberoplus_add_variants_use_upstream_counts():
     import collections
 
-    from bench import liberoplus as lp
+    from bench.suites import liberoplus as lp
 
     adds = [v for v in lp.variants() if "add" in v]
     assert collections.Counter(lp.added_count(v) for v in adds) == {1: 106, 2: 151, 3: 180,

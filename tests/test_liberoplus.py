@@ -1,22 +1,20 @@
 """The official LIBERO-Plus list: classification, counts, filters, prompts, plan."""
 
 import collections
-import json
 import re
 
 import pytest
 
-from bench import liberoplus as lp
-from bench.errors import BenchError
-from bench.plan import RunConfig, plan
-from tests.helpers import SHARED, run_bench
-
-FIXTURE = SHARED / "fixtures" / "liberoplus" / "task_classification.json"
+from bench.suites import liberoplus as lp
+from bench.core.errors import BenchError
+from bench.core.config import RunConfig
+from bench.suites.libero import plan
+from tests.helpers import ROOT, official_classification, run_bench, write_official_classification
 
 
 @pytest.fixture(scope="module")
 def official():
-    return json.loads(FIXTURE.read_text())
+    return official_classification()
 
 
 def test_all_10030_dimensions_match_upstream_classification(official):
@@ -29,7 +27,7 @@ def test_all_10030_dimensions_match_upstream_classification(official):
 
 
 def protocol_table():
-    text = (SHARED / "PROTOCOL.md").read_text()
+    text = (ROOT / "docs" / "protocol.md").read_text()
     out = {}
     for line in text.splitlines():
         m = re.match(r"\| (libero_\w+) \| (\d+) \| (\d+) \| (\d+) \| (\d+) \| (\d+) \| (\d+) \| (\d+) \| (\d+) \|", line)
@@ -62,7 +60,7 @@ def test_bench_list_counts_the_sweep_and_refuses_options_of_other_suites():
 
 
 def test_every_variant_has_a_base_libero_task():
-    from bench.suites import suite_tasks
+    from bench.sim.libero import suite_tasks
 
     for suite in lp.PLUS_SUITES:
         names = {t.name for t in suite_tasks(suite)}
@@ -93,10 +91,11 @@ def test_sample_is_stratified_seeded_and_exact():
         assert len(s) == n and len({v["dimension"] for v in s}) == 4, n
 
 
-def test_filters(official):
+def test_filters(official, tmp_path):
     vs = lp.select({"dimensions": "noise,camera", "task_suites": "libero_goal"})
     assert len(vs) == 379 + 408
-    vs = lp.select({"classification": str(FIXTURE), "difficulty": "5", "dimensions": "robot"})
+    cls = write_official_classification(tmp_path / "task_classification.json")
+    vs = lp.select({"classification": str(cls), "difficulty": "5", "dimensions": "robot"})
     ref = [e for s in official.values() for e in s
            if e["category"] == "Robot Initial States" and e["difficulty_level"] == 5]
     assert len(vs) == len(ref) and all(v["difficulty"] == 5 for v in vs)
@@ -156,7 +155,7 @@ def test_perturb_is_refused_for_the_liberoplus_suites():
 
 
 def test_tasks_selects_base_tasks_before_the_sample(tmp_path):
-    from bench.suites import suite_tasks
+    from bench.sim.libero import suite_tasks
 
     names = {s: {t.task_id: t.name for t in suite_tasks(s)} for s in lp.PLUS_SUITES}
     vs = lp.select({"task_suites": "libero_spatial,libero_goal"}, tasks=(0, 3))

@@ -18,7 +18,7 @@ ACTIONS[:, 6] = [-1, -1, 1, 1, 1]
 
 @pytest.fixture(scope="module")
 def env(spatial_task0):
-    from bench.env import LiberoEnv
+    from bench.sim.env import LiberoEnv
 
     e = LiberoEnv(spatial_task0.bddl_file, image_size=64)
     yield e
@@ -27,7 +27,7 @@ def env(spatial_task0):
 
 @pytest.fixture(scope="module")
 def init(spatial_task0):
-    from bench.suites import load_init_states
+    from bench.sim.libero import load_init_states
 
     return load_init_states(spatial_task0.init_states_file)[0]
 
@@ -221,8 +221,8 @@ def test_noise_draws_follow_the_frame_seed(env, init):
 def test_an_episode_seeds_its_noise_from_its_scene(env, init, spatial_task0):
     """Two official-style noise variants that share the run seed get other draws; one variant
     run twice gets the same (the episode derives the frame seed from its scene_key)."""
-    from bench.episode import episode_steps
-    from bench.spec import EpisodeSpec
+    from bench.execution.episode import episode_steps
+    from bench.core.spec import EpisodeSpec
     from policies.base import Policy  # reads images (needs_images); the loop only resets it
 
     t = spatial_task0

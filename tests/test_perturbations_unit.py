@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from bench.errors import BenchError
+from bench.core.errors import BenchError
 from perturbations import DIMENSIONS, PERTURBATIONS
 
 ALL = [(d, {}) for d in DIMENSIONS] + [
@@ -55,7 +55,7 @@ def test_bad_values(name, params):
 
 
 def test_cli_perturb_specs_parse():
-    from bench.cli import parse_perturb
+    from perturbations import parse_perturb
 
     assert parse_perturb("noise:kind=fog,level=2") == ("noise", {"kind": "fog", "level": 2})
     assert parse_perturb("camera:view=0/15/100/0/0")[1] == {"view": "0/15/100/0/0"}
@@ -362,8 +362,8 @@ def test_language_rewrites_are_deterministic_and_grow_with_level():
 
 def test_a_perturbation_given_twice_is_refused():
     """Rows record one variant per perturbation name, so a second spec would be untraceable."""
-    from bench.errors import BenchError
-    from bench.plan import perturbation_fields
+    from bench.core.errors import BenchError
+    from bench.suites.libero import perturbation_fields
 
     with pytest.raises(BenchError, match="camera given more than once"):
         perturbation_fields((("camera", {"level": 1}), ("camera", {"level": 3})))

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from bench.errors import BenchError
+from bench.core.errors import BenchError
 from tests.helpers import (FAST, ROOT, assert_all_ok_with_init0_retried, bench_cmd, rows,
                            run_bench)
 
@@ -343,12 +343,14 @@ def test_an_address_where_nothing_answers_fails_fast(tmp_path):
 
 
 def test_fingerprint_mismatch_is_refused():
-    from bench.ray_executor import check_fingerprint, fingerprint
+    from bench.core.provenance import check_fingerprint, fingerprint
 
-    mine = fingerprint()
+    from bench.sim.render import gl_info
+
+    mine = fingerprint(gl_info())
     # the GL implementation read from a real context, not just the MUJOCO_GL name
     assert mine["gl"] and mine["gl"].count(" | ") == 2, mine
-    assert "gl" not in fingerprint(gl=False)
+    assert "gl" not in fingerprint()
     # the image code that draws LIBERO-Plus noise and resizes a remote policy's images is in it
     import platform
     from importlib.metadata import version
@@ -380,7 +382,7 @@ def hooked_main(hook: str, argv: list) -> int:
     import time
 
     from bench import cli
-    from bench.ray_executor import RayExecutor
+    from bench.execution.ray_executor import RayExecutor
 
     if hook == "stall_first_row":
         record, once = RayExecutor.record, []

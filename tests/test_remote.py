@@ -13,7 +13,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from bench.errors import BenchError, EpisodeError, RunStopped  # noqa: E402
+from bench.core.errors import BenchError, EpisodeError, RunStopped  # noqa: E402
 from policies import codec, make_policy  # noqa: E402
 from policies.base import EpisodeInfo  # noqa: E402
 from tests.standins.serving import FakeServer, ServeProcess, free_port  # noqa: E402

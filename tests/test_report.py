@@ -4,9 +4,10 @@ import json
 
 import pytest
 
-from bench import report, stats
-from bench.errors import BenchError
-from bench.results import COLUMNS, format_row
+from bench.reporting import report
+from bench.reporting import stats
+from bench.core.errors import BenchError
+from bench.execution.rundir import COLUMNS, format_row
 
 
 def row(policy, suite, seed, success, status="ok", dimension="clean", key=None, plus=False,
@@ -104,7 +105,7 @@ def test_wilson_known_values():
 
 
 def test_report_refuses_missing_path(tmp_path):
-    from bench.errors import BenchError
+    from bench.core.errors import BenchError
 
     with pytest.raises(BenchError, match="does not exist"):
         report.render([tmp_path / "nope"])
@@ -127,7 +128,7 @@ def test_compare_known_answer(tmp_path):
     assert "| camera\u2020 | 6 | 0 | 66.67 | 33.33 | +33.33 |" in md
     assert f"| {stats.mcnemar_p(1, 3):.3g} | 3 | 1 |" in md
     assert stats.mcnemar_p(1, 3) == pytest.approx(0.625)
-    from bench.errors import BenchError
+    from bench.core.errors import BenchError
 
     with pytest.raises(BenchError, match="no ok rows for policy 'C'"):
         report.render([d], compare=("A", "C"))
@@ -198,7 +199,7 @@ def test_unfinished_run_is_marked_provisional_everywhere(tmp_path):
 
 
 def test_runs_that_differ_in_config_are_separate_rows_and_copies_are_refused(tmp_path):
-    from bench.errors import BenchError
+    from bench.core.errors import BenchError
 
     a = [row("p", "libero_spatial", 42, 1, key=f"e{i}") for i in range(4)]
     b = [row("p", "libero_spatial", 42, 0, key=f"e{i}") for i in range(4)]
@@ -304,7 +305,7 @@ def test_bad_files_give_one_line_errors(tmp_path, content, match):
 def test_compare_mean_over_groups_and_markdown_only(tmp_path):
     """camera: 100 ties; noise: A wins all 10. Pooled +9.1 pp; the unweighted mean over the two
     groups (what Avg. compares) +50.0 pp."""
-    from bench.errors import BenchError
+    from bench.core.errors import BenchError
 
     rows = []
     for dim, n, xa in (("camera", 100, 0), ("noise", 10, 1)):
@@ -461,7 +462,7 @@ def test_a_policy_arg_that_names_a_protocol_knob_is_not_hidden_by_it(tmp_path):
     changes every episode key but not the run's wait_steps: the two runs are two labels, never
     one label counting each scene twice. Two runs the report cannot tell apart (no manifests)
     covering the same scenes are refused, not pooled."""
-    from bench.errors import BenchError
+    from bench.core.errors import BenchError
 
     def rows_of(tag):
         out = []
@@ -535,7 +536,7 @@ def test_avg_over_columns_with_different_seeds_is_marked_and_not_final(tmp_path)
 
 
 def test_an_attempts_file_is_not_read_as_results(tmp_path):
-    from bench.errors import BenchError
+    from bench.core.errors import BenchError
 
     d = write(tmp_path, [row("p", "libero_goal", 42, 1)])
     (d / "attempts.csv").write_text((d / "episodes.csv").read_text())
@@ -661,10 +662,10 @@ def test_a_partial_last_line_and_repeated_ok_rows_are_said_not_dropped_unseen(tm
 def test_the_paper_reference_rows_are_protocol_mds_and_each_avg_is_its_columns_mean():
     import re
 
-    from bench.reference import PAPER_LIBERO, PAPER_PLUS
-    from tests.helpers import SHARED
+    from bench.reporting.reference import PAPER_LIBERO, PAPER_PLUS
+    from tests.helpers import ROOT
 
-    text = " ".join((SHARED / "PROTOCOL.md").read_text().split())
+    text = " ".join((ROOT / "docs" / "protocol.md").read_text().split())
     num = r"(\d+\.\d+)"
     for table, width in ((PAPER_PLUS, 7), (PAPER_LIBERO, 4)):
         assert len(table) == 4
@@ -764,8 +765,8 @@ def test_the_protocol_sizes_behind_the_subset_mark_are_the_official_lists():
     task's 50 init states per LIBERO suite."""
     import collections
 
-    from bench.liberoplus import select
-    from bench.suites import suite_tasks
+    from bench.suites.liberoplus import select
+    from bench.sim.libero import suite_tasks
 
     assert dict(collections.Counter(v["dimension"] for v in select({}, None))) == \
         report.PLUS_FULL and sum(report.PLUS_FULL.values()) == 10030

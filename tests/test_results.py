@@ -4,8 +4,8 @@ import json
 
 import pytest
 
-from bench.errors import BenchError, SpecMismatch
-from bench.results import COLUMNS, RunDir, format_row, read_rows
+from bench.core.errors import BenchError, SpecMismatch
+from bench.execution.rundir import COLUMNS, RunDir, format_row, read_rows
 
 
 def make_row(i):
@@ -253,7 +253,7 @@ def test_a_failed_start_leaves_nothing_that_blocks_the_next(tmp_path, capsys):
 
 
 def test_an_ok_row_is_never_superseded_by_an_error_row():
-    from bench.results import latest_by_key
+    from bench.execution.rundir import latest_by_key
 
     err = {"episode_key": "k", "status": "error"}
     ok = {"episode_key": "k", "status": "ok"}
@@ -346,7 +346,7 @@ def test_out_that_cannot_be_created_is_one_line(tmp_path):
 
 
 def test_the_policy_identity_is_kept_and_another_refused(tmp_path):
-    from bench.worker import policy_identity
+    from bench.core.provenance import policy_identity
     from policies.base import Policy
 
     ckpt = tmp_path / "model.pt"
@@ -414,7 +414,7 @@ def test_a_corrupt_policy_json_beside_rows_is_refused(tmp_path):
 
 
 def test_a_large_file_is_fingerprinted_by_its_ends(tmp_path):
-    from bench.worker import file_fingerprint
+    from bench.core.provenance import file_fingerprint
 
     big = tmp_path / "ckpt.pt"
     data = bytearray(3 << 20)
@@ -586,14 +586,13 @@ def test_an_edited_classification_file_is_refused_on_resume(tmp_path):
     edit under the same path changes no episode key, so the manifest fingerprints the content
     and a resume after an edit is refused, the rows untouched."""
     import hashlib
-    import shutil
 
-    from bench.plan import RunConfig
-    from bench.runner import input_fingerprint
-    from tests.helpers import SHARED
+    from bench.core.config import RunConfig
+    from bench.execution.runner import input_fingerprint
+    from tests.helpers import write_official_classification
 
     cls = tmp_path / "classification.json"
-    shutil.copy(SHARED / "fixtures" / "liberoplus" / "task_classification.json", cls)
+    write_official_classification(cls)
     cfg = RunConfig(policy="noop", suite="libero_plus", extra={"classification": str(cls)})
     fp = input_fingerprint(cfg)
     assert fp == {"classification_sha256": hashlib.sha256(cls.read_bytes()).hexdigest()}

@@ -137,9 +137,10 @@ def test_deterministic():
 
 @pytest.mark.sim
 def test_succeeds_on_libero_spatial_task0(libero_env, spatial_task0):
-    from bench.episode import run_episode
-    from bench.spec import EpisodeSpec
-    from bench.suites import PROTOCOLS, load_init_states
+    from bench.execution.episode import run_episode
+    from bench.core.spec import EpisodeSpec
+    from bench.core.vocab import PROTOCOLS
+    from bench.sim.libero import load_init_states
 
     p = PROTOCOLS["openpi"]
     limit = p.limit("libero_spatial")

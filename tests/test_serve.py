@@ -273,7 +273,7 @@ def test_policies_get_writable_images_and_chunks_are_checked():
 def test_a_relayed_remotes_run_stop_reaches_the_client_as_an_error_frame():
     """A served `remote` whose own server was swapped raises RunStopped (a BaseException):
     its client gets the reason as openpi's error frame, not a bare close."""
-    from bench.errors import RunStopped
+    from bench.core.errors import RunStopped
 
     class Relay(Policy):
         name = "relay"

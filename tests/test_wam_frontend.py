@@ -14,7 +14,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from bench.errors import BenchError, DependencyNotInstalled  # noqa: E402
+from bench.core.errors import BenchError, DependencyNotInstalled  # noqa: E402
 from policies import make_policy  # noqa: E402
 from policies import wam  # noqa: E402
 from policies.base import EpisodeInfo  # noqa: E402

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bench.errors import BenchError, DependencyNotInstalled
+from bench.core.errors import BenchError, DependencyNotInstalled
 from policies import make_policy
 from policies.base import EpisodeInfo
 

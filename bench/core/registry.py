@@ -10,7 +10,7 @@ import difflib
 import importlib
 from typing import Any, Callable
 
-from bench.errors import BenchError
+from bench.core.errors import BenchError
 
 
 class Registry:

@@ -29,9 +29,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from bench.errors import EpisodeError
-from bench.render import unpin_import_frames
-from bench.suites import configure_libero
+from bench.core.errors import EpisodeError
+from bench.sim.render import unpin_import_frames
+from bench.sim.libero import configure_libero
 
 CAMERAS = {"agentview": "agentview", "wrist": "robot0_eye_in_hand"}
 # Model fields a perturbation may edit; restored before every reset (all small arrays).
@@ -84,7 +84,7 @@ class LiberoEnv:
         configure_libero()
         from libero.libero.envs import OffScreenRenderEnv
 
-        from bench.liberoplus_assets import ensure_registered
+        from bench.sim.liberoplus_assets import ensure_registered
 
         ensure_registered(bddl_file)  # LIBERO-Plus classes a harness-written BDDL names (else no-op)
 
@@ -113,7 +113,7 @@ class LiberoEnv:
         self._dirty_textures: set[int] = set()
         self._raw_obs: dict = {}
         self.frames_rendered = 0
-        from bench.fast_step import FastStepper
+        from bench.sim.fast_step import FastStepper
 
         # the standard loop (render_every_step) keeps robosuite's own step, camera observables and all
         self._stepper = None if render_every_step else FastStepper(self._env.env, fast=fast_step)

@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import collections
 import datetime
-import hashlib
-import json
 import os
 import signal
 import sys
@@ -18,8 +16,9 @@ import zlib
 
 import numpy as np
 
-from bench.errors import BenchError, EpisodeError, RunStopped
-from bench.spec import EpisodeSpec, canonical_json
+from bench.core.errors import BenchError, EpisodeError, RunStopped
+from bench.core.provenance import policy_identity
+from bench.core.spec import EpisodeSpec, canonical_json
 
 MAX_SCENES = 1  # built scenes kept per worker (LRU); one LIBERO scene holds ~1.7 GB here
 
@@ -63,7 +62,7 @@ class Worker:
 
         self.policy = policy if policy is not None else make_policy(policy_name, policy_config)
         self.protocol = protocol
-        from bench.suites import get_protocol
+        from bench.core.vocab import get_protocol
 
         self.strict_chunks = get_protocol(protocol).strict_chunks
         served = (getattr(self.policy, "server_metadata", None) or {}).get("protocol")
@@ -81,7 +80,7 @@ class Worker:
 
     def env_for(self, spec: EpisodeSpec, slot: int = 0, scene: str | None = None):
         """The built scene ``scene`` (default the spec's), reused while it stays in the LRU."""
-        from bench.env import LiberoEnv
+        from bench.sim.env import LiberoEnv
 
         scene = scene or spec.scene
         key = (scene, spec.image_size, slot)
@@ -105,7 +104,7 @@ class Worker:
             env.close()
 
     def init_state(self, spec: EpisodeSpec):
-        from bench.suites import load_init_states
+        from bench.sim.libero import load_init_states
 
         if spec.init_states_file not in self._init_cache:
             try:
@@ -144,7 +143,7 @@ class Worker:
 
     def start(self, spec: EpisodeSpec, attempt: int, slot: int = 0) -> dict:
         """Build what the episode needs; returns its slot state (row, generator, first obs)."""
-        from bench.episode import episode_steps
+        from bench.execution.episode import episode_steps
 
         row = base_row(spec)
         row.update(attempt=attempt, protocol=self.protocol, worker=self.wid)
@@ -160,7 +159,7 @@ class Worker:
                 if spec.suite != "libero_plus":  # official variants keep their difficulty level
                     row["level"] = max(levels) if levels else spec.level
             if self.video_dir:
-                from bench.video import Recorder
+                from bench.sim.video import Recorder
 
                 st["recorder"] = Recorder(self.video_dir, spec)  # never raises: a side output
             st["gen"] = episode_steps(env, self.policy, spec, self.init_state(spec), perts,
@@ -238,7 +237,7 @@ class Worker:
         """K episodes in lockstep: one policy call per round for every env that needs a chunk;
         yields each episode's row as it ends, so that a crash later in the batch loses only the
         episodes still running."""
-        from bench.episode import _phase
+        from bench.execution.episode import _phase
 
         # K envs live at once: the scene LRU must not close one that a batch-mate still steps
         self.slots = max(self.slots, len(items))
@@ -294,36 +293,6 @@ class Worker:
         self.policy.close()
 
 
-def file_fingerprint(path: str) -> dict:
-    """Size and a SHA-256 of a file's first and last MiB: cheap on a 10 GB checkpoint, and a
-    retrained or replaced file at the same path shows (a copy elsewhere does not)."""
-    p = os.path.realpath(path)
-    size = os.path.getsize(p)
-    h = hashlib.sha256()
-    with open(p, "rb") as f:
-        h.update(f.read(1 << 20))
-        if size > 2 << 20:
-            f.seek(-(1 << 20), os.SEEK_END)
-        h.update(f.read(1 << 20))
-    return {"size": size, "sha256_ends": h.hexdigest()[:16]}
-
-
-def policy_identity(policy) -> dict:
-    """What this worker's policy says it is (``metadata()``: config, a remote server's metadata
-    frame, a WAM's checkpoint and stats), with a fingerprint of every file it names; the run dir
-    keeps the first one and refuses another (bench.results.RunDir.check_policy)."""
-    md = policy.metadata() if hasattr(policy, "metadata") else {"class": type(policy).__name__}
-    md = json.loads(canonical_json(md))
-    files = {}
-    for where in (md, md.get("config") or {}):
-        for k, v in where.items():
-            if isinstance(v, str) and v and os.path.isfile(v) and k != "url":
-                files[k] = file_fingerprint(v)
-    if files:
-        md["files"] = files
-    return md
-
-
 def die_with_parent(parent_pid: int | None) -> None:
     """Linux: have the kernel kill this process when its parent dies (a killed ``bench run``
     must not leave ~2 GB workers blocked on an inbox no one will write to)."""
@@ -369,7 +338,7 @@ def _worker_main(wid: int, args: dict, inbox, outbox) -> None:
     except Exception as e:
         outbox.send(("fatal", wid, f"could not describe the policy: {type(e).__name__}: {e}"))
         return
-    from bench.render import gl_info
+    from bench.sim.render import gl_info
 
     outbox.send(("ready", wid, {"pid": os.getpid(), "policy": ident, "gl": gl_info()}))
     while True:

@@ -10,7 +10,7 @@ import os
 import subprocess
 import sys
 
-from bench.errors import DependencyNotInstalled
+from bench.core.errors import DependencyNotInstalled
 
 _PROBE = "import mujoco; c = mujoco.GLContext(8, 8); c.make_current(); c.free()"
 _BACKENDS = ("egl", "osmesa")

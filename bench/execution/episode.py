@@ -28,8 +28,8 @@ import zlib
 
 import numpy as np
 
-from bench.errors import EpisodeError
-from bench.suites import NOOP_ACTION
+from bench.core.errors import EpisodeError
+from bench.core.vocab import NOOP_ACTION
 from policies.base import EpisodeInfo
 
 

@@ -20,10 +20,12 @@ import sys
 import time
 from pathlib import Path
 
-from bench.errors import BenchError, Interrupted
-from bench.plan import RunConfig, plan
-from bench.results import RunDir, versions
-from bench.spec import EpisodeSpec
+from bench.core.errors import BenchError, Interrupted
+from bench.core.config import RunConfig
+from bench.suites.libero import plan
+from bench.execution.rundir import RunDir
+from bench.core.provenance import versions
+from bench.core.spec import EpisodeSpec
 
 
 @dataclasses.dataclass
@@ -110,7 +112,7 @@ def input_fingerprint(cfg: RunConfig) -> dict:
         except OSError as e:
             raise BenchError(f"--classification {path} cannot be read ({e.strerror})") from None
     if cfg.extra.get("liberoplus_assets"):
-        from bench.liberoplus_assets import assets_fingerprint
+        from bench.sim.liberoplus_assets import assets_fingerprint
 
         sha = assets_fingerprint(cfg.extra["liberoplus_assets"])
         if sha:
@@ -119,7 +121,7 @@ def input_fingerprint(cfg: RunConfig) -> dict:
 
 
 def run(cfg: RunConfig, opts: ExecOptions) -> Summary:
-    from bench.render import setup_gl
+    from bench.sim.render import setup_gl
 
     specs = plan(cfg)
     if not specs:  # a run dir of nothing, exit 0, would read as a finished run
@@ -139,14 +141,14 @@ def run(cfg: RunConfig, opts: ExecOptions) -> Summary:
                 "policy": {"name": cfg.policy, "class": f"{pcls.__module__}.{pcls.__name__}",
                            "declared_protocol": pcls.protocol, "config": cfg.policy_config},
                 "renderer": os.environ.get("MUJOCO_GL") or "auto"}
-    from bench.ray_executor import fingerprint
+    from bench.core.provenance import fingerprint
 
     setup_gl()  # the renderer is part of the environment fingerprint
     manifest["renderer"] = os.environ.get("MUJOCO_GL")
     # The workers render, not this process: the first worker's GL implementation is recorded
     # (RunDir.check_fingerprint_key) and every later one must match it. Reading it here would
     # cost every `bench run` a robosuite import and a GL context (~1.5 s).
-    manifest["fingerprint"] = {**fingerprint(gl=False), **input_fingerprint(cfg)}
+    manifest["fingerprint"] = {**fingerprint(), **input_fingerprint(cfg)}
 
     def same_plan(done: dict) -> None:
         stray = set(done) - set(keys)
@@ -166,7 +168,7 @@ def run(cfg: RunConfig, opts: ExecOptions) -> Summary:
                 or (opts.retry_errors and done[s.episode_key]["status"] != "ok")]
         summary = Summary(planned=len(mine), skipped=len(mine) - len(todo))
         if not todo:
-            from bench.video import sweep_partials
+            from bench.sim.video import sweep_partials
 
             sweep_partials(rd.path / "videos", mine)  # what a start killed outright left
             rd.announce()
@@ -175,7 +177,7 @@ def run(cfg: RunConfig, opts: ExecOptions) -> Summary:
         t0 = time.time()
         try:
             if opts.executor == "ray":
-                from bench.ray_executor import run_ray
+                from bench.execution.ray_executor import run_ray
 
                 run_ray(cfg, opts, todo, rd, summary, backend)
             else:
@@ -183,7 +185,7 @@ def run(cfg: RunConfig, opts: ExecOptions) -> Summary:
         finally:
             # the workers are gone: what they left unfinished is no video (also of an earlier
             # start killed outright, or one with --video where this one has none)
-            from bench.video import sweep_partials
+            from bench.sim.video import sweep_partials
 
             sweep_partials(rd.path / "videos", mine)
         summary.wall_s = time.time() - t0
@@ -238,7 +240,7 @@ class LocalExecutor:
             self.args["env"]["LP_NUM_THREADS"] = "1"
         self.gpus: list[str] = []
         if opts.workers > 1 and self.spreads_gpus:
-            from bench.render import local_gpu_split
+            from bench.sim.render import local_gpu_split
 
             self.gpus, why = local_gpu_split(backend, str(cfg.policy_config.get("device", "")))
             if self.gpus:
@@ -267,7 +269,7 @@ class LocalExecutor:
                 self.k = 1
 
     def spawn(self) -> None:
-        from bench.worker import worker_main
+        from bench.execution.worker import worker_main
 
         wid = self.next_wid
         self.next_wid += 1
@@ -279,7 +281,7 @@ class LocalExecutor:
         reader, writer = self.ctx.Pipe(duplex=False)
         args, gpu = self.args, None
         if self.gpus:  # a replacement takes the GPU its lost worker left
-            from bench.render import least_loaded
+            from bench.sim.render import least_loaded
 
             gpu = least_loaded(self.gpus, [w.get("gpu") for w in self.workers.values()])
             args = dict(args, env={**args["env"], "CUDA_VISIBLE_DEVICES": gpu})
@@ -451,7 +453,7 @@ class LocalExecutor:
 
     def infra_error(self, spec: EpisodeSpec, reason: str, wid: int, since: float) -> int:
         """Record an episode lost with its worker (died, hung); returns as ``record`` does."""
-        from bench.worker import base_row, finished_at
+        from bench.execution.worker import base_row, finished_at
 
         row = base_row(spec)
         row.update(status="error", error=reason, attempt=self.attempts[spec.episode_key],

@@ -1,10 +1,9 @@
-"""The DreamWAM paper's reported numbers (PROTOCOL.md), printed beside measured rows."""
+"""The DreamWAM paper's reported numbers (docs/protocol.md), printed beside measured rows."""
 
 from __future__ import annotations
 
-from bench.report import (LIBERO_COLS, PARTIAL, PLUS_COLS, PLUS_NAMES, SUBSET, UNEVEN, _avg_md,
-                          _cell_md)
-from bench.suites import SUITE_COLUMNS
+from bench.reporting.report import (LIBERO_COLS, PARTIAL, PLUS_COLS, PLUS_NAMES, SUBSET, UNEVEN, _avg_md, _cell_md)
+from bench.core.vocab import SUITE_COLUMNS
 
 # Two seeds each; per-column values, then the paper's Avg.
 PAPER_PLUS = {

@@ -4,23 +4,26 @@ from __future__ import annotations
 
 import collections
 
-from bench.errors import BenchError
+from bench.core.errors import BenchError
 
 
 def list_suite(suite: str, extra: dict, tasks=None) -> str:
-    from bench.suites import LIBERO_SUITES, canonical_suite, suite_tasks, task_ids
+    from bench.core.vocab import LIBERO_SUITES, canonical_suite
+    from bench.sim.libero import suite_tasks, task_ids
 
     suite = canonical_suite(suite)
     if suite == "libero_plus":
-        from bench.liberoplus import DIMENSIONS, PLUS_SUITES, select
+        from bench.core.vocab import DIMENSIONS, PLUS_SUITES
+        from bench.suites.liberoplus import select
 
         vs = select(extra, tasks)
         counts = collections.Counter((v["task_suite"], v["dimension"]) for v in vs)
         suites = [s for s in PLUS_SUITES if any(c[0] == s for c in counts)]
         return table(suites, list(DIMENSIONS), counts)
     if suite == "libero_plus_sweep":
-        from bench.liberoplus import DIMENSIONS, PLUS_SUITES, sweep_plan
-        from bench.plan import RunConfig
+        from bench.core.vocab import DIMENSIONS, PLUS_SUITES
+        from bench.suites.liberoplus import sweep_plan
+        from bench.core.config import RunConfig
 
         specs = sweep_plan(RunConfig(policy="noop", suite=suite, tasks=tasks, extra=extra))
         counts = collections.Counter((s.task_suite, s.dimension) for s in specs)

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import collections
 
-from bench import stats
-from bench.errors import BenchError
-from bench.report import LIBERO_COLS, PARTIAL, PLUS_COLS, _perturbed_column, label_of
+from bench.reporting import stats
+from bench.core.errors import BenchError
+from bench.reporting.report import LIBERO_COLS, PARTIAL, PLUS_COLS, _perturbed_column, label_of
 
 #: the groups whose unweighted mean is a report's Avg.: LIBERO's four suites (LIBERO-90 is shown
 #: after Avg., not in it) and LIBERO-Plus's seven dimensions
