@@ -4,7 +4,7 @@ and/or distractor objects from LIBERO's own object pool are added (``distractors
 Shift (``level`` or ``shift``): every free-jointed object (LIBERO's movable objects; fixtures such
 as cabinets and stoves stay) is moved horizontally in a random direction by
 ``mean_shift * U(0.5, 1.5)``, so the mean displacement is ``mean_shift``: by level 2.9 / 3.95 /
-5.0 / 6.05 / 7.1 cm, the 2.9-7.1 cm range of LIBERO-Plus's ``_levelL_sampleS`` variants (PROTOCOL)
+5.0 / 6.05 / 7.1 cm, the 2.9-7.1 cm range of LIBERO-Plus's ``_levelL_sampleS`` variants (docs/protocol.md)
 spaced evenly (their BDDLs move region centres by 3.1 / 4.1 / 5.1 / 6.1 / 7.3 cm on average, about
 1 cm a level); or ``shift`` metres given explicitly. A draw that makes any moved object penetrate another body (beyond
 what the init state already had) is redrawn, up to 30 times, then the shifts are halved until it is

@@ -26,9 +26,19 @@ class OutsideReads:
             if os.environ.get(var):
                 allowed.add(Path(os.environ[var]))
         self.allowed = tuple(sorted(str(p.resolve()) for p in allowed))
+        #: the folders beside the checkout (a clone under /tmp has them under an allowed root):
+        #: all but temp dirs of test runs and hidden ones
+        self.beside = tuple(sorted(
+            str(d.resolve()) for d in ROOT.parent.iterdir()
+            if d.is_dir() and d.resolve() != ROOT and not d.name.startswith((".", "pytest-of-"))
+            and d.name not in ("ray", "tmp") and not any(
+                a == str(d.resolve()) or a.startswith(str(d.resolve()) + "/")
+                for a in self.allowed)))
         self.seen: list[str] = []
 
     def ok(self, path: str) -> bool:
+        if any(path == b or path.startswith(b + "/") for b in self.beside):
+            return False  # a folder beside the checkout, even where that is under /tmp
         return any(path == a or path.startswith(a.rstrip("/") + "/") for a in self.allowed)
 
     def hook(self, event, args):

@@ -52,7 +52,7 @@ def test_user_choice_is_respected(monkeypatch):
 
 def test_libero_config_is_written_before_import(tmp_path):
     cfg = tmp_path / "cfg"
-    code = ("import os, sys; from bench.suites import configure_libero; p = configure_libero(); "
+    code = ("import os, sys; from bench.sim.libero import configure_libero; p = configure_libero(); "
             "print(p, 'libero' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          env=dict(os.environ, LIBERO_CONFIG_PATH=str(cfg)), stdin=subprocess.DEVNULL)

@@ -19,10 +19,10 @@ LAYERS = (
     ("bench.sim",),
     ("policies", "perturbations"),
     ("bench.suites",),
-    ("bench.execution",),
+    ("bench.execution", "bench.envs"),
     ("bench.reporting",),
     ("bench.api",),
-    ("bench.cli", "bench.preview", "bench"),
+    ("bench.cli", "bench.runfile", "bench.preview", "bench"),
 )
 #: packages in one layer that must not import each other
 INDEPENDENT = (("policies", "perturbations"),)
@@ -172,11 +172,13 @@ def test_opening_a_file_beside_the_repo_fails_the_test():
     from tests.guard import OUTSIDE
 
     start = len(OUTSIDE.seen)
-    outside = ROOT.parent / "a-folder-beside-the-repo" / "notes.md"
+    outside = Path("/") / "a-folder-no-checkout-has" / "notes.md"
     try:
         open(outside)
     except OSError:
         pass
-    assert OUTSIDE.seen[start:] == [str(outside.resolve())]
+    assert OUTSIDE.seen[start:] == [str(outside)]
     del OUTSIDE.seen[start:]  # this one was on purpose
+    # every folder beside the checkout is out of bounds, also where /tmp holds the checkout
+    assert not any(OUTSIDE.ok(b + "/notes.md") for b in OUTSIDE.beside)
     assert OUTSIDE.ok(str(ROOT / "docs" / "protocol.md"))

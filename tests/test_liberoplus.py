@@ -1,14 +1,16 @@
 """The official LIBERO-Plus list: classification, counts, filters, prompts, plan."""
 
 import collections
+import dataclasses
 import re
 
 import pytest
 
 from bench.suites import liberoplus as lp
 from bench.core.errors import BenchError
-from bench.core.config import RunConfig
-from bench.suites.libero import plan
+from bench.suites.config import RunConfig
+from bench.suites import plan
+from bench.suites.liberoplus import LiberoPlusOptions as Opts
 from tests.helpers import ROOT, official_classification, run_bench, write_official_classification
 
 
@@ -92,33 +94,37 @@ def test_sample_is_stratified_seeded_and_exact():
 
 
 def test_filters(official, tmp_path):
-    vs = lp.select({"dimensions": "noise,camera", "task_suites": "libero_goal"})
+    vs = lp.select(Opts(dimensions="noise,camera", task_suites="libero_goal"))
     assert len(vs) == 379 + 408
     cls = write_official_classification(tmp_path / "task_classification.json")
-    vs = lp.select({"classification": str(cls), "difficulty": "5", "dimensions": "robot"})
+    vs = lp.select(Opts(classification=str(cls), difficulty="5", dimensions="robot"))
     ref = [e for s in official.values() for e in s
            if e["category"] == "Robot Initial States" and e["difficulty_level"] == 5]
     assert len(vs) == len(ref) and all(v["difficulty"] == 5 for v in vs)
-    assert len(lp.select({"limit": 7})) == 7
+    assert len(lp.select(Opts(limit=7))) == 7
     with pytest.raises(BenchError, match="needs --classification"):
-        lp.select({"difficulty": "1"})
+        lp.select(Opts(difficulty="1"))
     with pytest.raises(BenchError, match="unknown"):
-        lp.select({"dimensions": "camra"})
+        lp.select(Opts(dimensions="camra"))
 
 
 def test_prompts_and_broken_rewrite_flag():
-    cfg = RunConfig(policy="noop", suite="libero_plus", extra={"task_suites": "libero_10",
-                                                               "dimensions": "language"})
+    cfg = RunConfig(policy="noop", suite="libero_plus",
+                    options=Opts(task_suites="libero_10", dimensions="language"))
     specs = {s.variant["id"]: s for s in plan(cfg)}
     broken = specs[1401]
     assert broken.flags == "broken_rewrite"
     assert broken.instruction.startswith("here are 20 variations of the given instruction")
     assert sum(1 for s in specs.values() if s.flags) == 1
-    cfg = RunConfig(policy="noop", suite="libero_plus", extra={"task_suites": "libero_spatial",
-                                                               "dimensions": "noise", "limit": 1})
-    clean = plan(cfg)[0]
+    opts = Opts(task_suites="libero_spatial", dimensions="noise", limit=1, prompt_source="clean")
+    clean = plan(RunConfig(policy="noop", suite="libero_plus", options=opts))[0]
     official = plan(RunConfig(policy="noop", suite="libero_plus",
-                              extra={**cfg.extra, "prompt_source": "official"}))[0]
+                              options=dataclasses.replace(opts, prompt_source="official")))[0]
+    # the published condition is the default
+    default = plan(RunConfig(policy="noop", suite="libero_plus", options=Opts(
+        task_suites="libero_spatial", dimensions="noise", limit=1)))[0]
+    assert default.instruction == official.instruction
+    assert Opts().prompt_source == "official" and Opts().liberoplus_noise == "current"
     assert "noise" not in clean.instruction and "view" not in clean.instruction
     assert official.instruction.startswith(clean.instruction.split(" ")[0])
     assert re.search(r"view 0 0 100 0 0 initstate 0 noise \d+$", official.instruction)
@@ -158,22 +164,22 @@ def test_tasks_selects_base_tasks_before_the_sample(tmp_path):
     from bench.sim.libero import suite_tasks
 
     names = {s: {t.task_id: t.name for t in suite_tasks(s)} for s in lp.PLUS_SUITES}
-    vs = lp.select({"task_suites": "libero_spatial,libero_goal"}, tasks=(0, 3))
+    vs = lp.select(Opts(task_suites="libero_spatial,libero_goal"), tasks=(0, 3))
     assert vs and {v["base"] for v in vs} == {names[s][i] for s in ("libero_spatial", "libero_goal")
                                                for i in (0, 3)}
-    everything = lp.select({"task_suites": "libero_spatial,libero_goal"})
+    everything = lp.select(Opts(task_suites="libero_spatial,libero_goal"))
     assert len(vs) == sum(v["base"] in {names[v["task_suite"]][0], names[v["task_suite"]][3]}
                           for v in everything)
     # the sample is drawn from task 0's variants, so every dimension keeps a share of them
-    sample = lp.select({"task_suites": "libero_spatial", "sample": 20}, tasks=(0,))
+    sample = lp.select(Opts(task_suites="libero_spatial", sample=20), tasks=(0,))
     assert len(sample) == 20 and {v["base"] for v in sample} == {names["libero_spatial"][0]}
     assert len({v["dimension"] for v in sample}) == 7
     specs = plan(RunConfig(policy="noop", suite="libero_plus", tasks=(2,),
-                           extra={"task_suites": "libero_object", "dimensions": "camera"}))
+                           options=Opts(task_suites="libero_object", dimensions="camera")))
     assert specs and {s.task_id for s in specs} == {2}
     with pytest.raises(BenchError, match=r"--tasks \[10\] out of range"):
-        lp.select({"task_suites": "libero_spatial"}, tasks=(0, 10))
-    n = len(lp.select({"task_suites": "libero_spatial"}, tasks=(1,)))
+        lp.select(Opts(task_suites="libero_spatial"), tasks=(0, 10))
+    n = len(lp.select(Opts(task_suites="libero_spatial"), tasks=(1,)))
     p = run_bench("list", "--suite", "libero_plus", "--task-suites", "libero_spatial", "--tasks",
                   "1", check=True)
     assert p.stdout.strip().splitlines()[-1].endswith(f"| {n} |") and n < 2402 / 5
@@ -187,12 +193,10 @@ def test_tasks_selects_base_tasks_before_the_sample(tmp_path):
 
 
 def test_task_suites_are_read_as_suite_names_are_and_only_liberoplus_ones():
-    import argparse
-
-    from bench.cli import liberoplus_extra
+    from bench.suites.sweep import SweepOptions
 
     def extra(suite="libero_plus", **kw):
-        return liberoplus_extra(argparse.Namespace(**kw), suite)
+        return (Opts if suite == "libero_plus" else SweepOptions)(**kw).as_extra()
 
     assert extra(task_suites="libero_spatial, libero_long")["task_suites"] == \
         "libero_spatial,libero_10"

@@ -262,15 +262,16 @@ def test_the_assets_content_is_fingerprinted_so_an_edit_under_one_path_is_seen(t
     refused as another environment). A touch is not an edit."""
     from bench.core.errors import SpecMismatch
     from bench.sim.liberoplus_assets import _READ
-    from bench.core.config import RunConfig
-    from bench.suites.libero import plan
+    from bench.suites.config import RunConfig
+    from bench.suites import plan
     from bench.execution.rundir import RunDir
     from bench.execution.runner import input_fingerprint
 
     assets = make_fake_assets(tmp_path / "a")
-    cfg = RunConfig(policy="noop", suite="libero_plus", extra={
-        "liberoplus_assets": str(assets), "dimensions": "background", "task_suites": SUITE,
-        "limit": 1})
+    from bench.suites.liberoplus import LiberoPlusOptions
+
+    cfg = RunConfig(policy="noop", suite="libero_plus", options=LiberoPlusOptions(
+        liberoplus_assets=str(assets), dimensions="background", task_suites=SUITE, limit=1))
 
     def fingerprint():
         _READ.clear()

@@ -77,7 +77,10 @@ def canonical_suite(name: str) -> str:
 
 
 
+#: the LIBERO suites LIBERO-Plus perturbs
 PLUS_SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
+#: the run suites whose rows are LIBERO-Plus variants (not PLUS_SUITES, the suites they perturb)
+PLUS_RUN_SUITES = ("libero_plus", "libero_plus_sweep")
 
 
 DIMENSIONS = ("camera", "robot", "language", "light", "background", "noise", "layout")

@@ -1,17 +1,21 @@
-"""RunConfig and the deterministic episode plan.
-
-The plan is a list of EpisodeSpecs ordered by scene, so a worker reuses one built scene for every
-episode and in-place variant of the same base task.
-"""
+"""LIBERO's own suites: every task x its 50 fixed init states, one episode per init state and
+seed, optionally under user ``--perturb`` transforms."""
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
 
 from bench.core.errors import BenchError
-from bench.core.config import RunConfig
 from bench.core.spec import EpisodeSpec
-from bench.core.vocab import LIBERO_SUITES, canonical_suite
+from bench.core.vocab import SUITE_COLUMNS
 from bench.sim.libero import suite_tasks, task_ids
+from bench.suites.base import Suite
+
+if TYPE_CHECKING:
+    from bench.suites.config import RunConfig
+
+#: LIBERO's init states per task
+INIT_STATES = 50
 
 
 def perturbation_fields(perturb: tuple) -> dict:
@@ -36,28 +40,49 @@ def perturbation_fields(perturb: tuple) -> dict:
             "level": max(levels) if levels else None}
 
 
-def plan(cfg: RunConfig) -> list[EpisodeSpec]:
-    suite = canonical_suite(cfg.suite)
-    if suite in ("libero_plus", "libero_plus_sweep"):
-        from bench.suites import liberoplus
+class LiberoSuite(Suite):
+    """One LIBERO suite; its rows fill the LIBERO table's column of that suite."""
 
-        return liberoplus.plan(cfg)
-    if suite not in LIBERO_SUITES:
-        suite_tasks(suite)  # raises the unknown-suite error
-    tasks = suite_tasks(suite)
-    ids = task_ids(suite, cfg.tasks)
-    pf = perturbation_fields(cfg.perturb)
-    max_steps, wait, replan = cfg.resolved_protocol(suite)
-    specs = []
-    for tid in ids:
-        t = tasks[tid]
-        for seed in cfg.seeds:
-            for k in range(cfg.episodes_per_task):
-                specs.append(EpisodeSpec(
-                    suite=suite, task_suite=suite, task_id=tid, task_name=t.name,
-                    bddl_file=t.bddl_file, init_states_file=t.init_states_file, init_state=k,
-                    instruction=t.language, seed=seed, policy=cfg.policy,
-                    policy_config=cfg.policy_config, max_steps=max_steps, wait_steps=wait,
-                    replan_steps=replan, image_size=cfg.image_size,
-                    perturbations=tuple(cfg.perturb), **pf))
-    return specs
+    table = "LIBERO"
+    takes_episodes_per_task = True
+    takes_perturb = True
+
+    @property
+    def column(self) -> str:
+        return SUITE_COLUMNS[self.name]
+
+    def plan(self, cfg: RunConfig) -> list[EpisodeSpec]:
+        tasks = suite_tasks(self.name)
+        pf = perturbation_fields(cfg.perturb)
+        max_steps, wait, replan = cfg.resolved_protocol(self.name)
+        specs = []
+        for tid in task_ids(self.name, cfg.tasks):
+            t = tasks[tid]
+            for seed in cfg.seeds:
+                for k in range(cfg.episodes_per_task):
+                    specs.append(EpisodeSpec(
+                        suite=self.name, task_suite=self.name, task_id=tid, task_name=t.name,
+                        bddl_file=t.bddl_file, init_states_file=t.init_states_file,
+                        init_state=k, instruction=t.language, seed=seed, policy=cfg.policy,
+                        policy_config=cfg.policy_config, max_steps=max_steps, wait_steps=wait,
+                        replan_steps=replan, image_size=cfg.image_size,
+                        perturbations=tuple(cfg.perturb), **pf))
+        return specs
+
+    def describe(self, cfg: RunConfig) -> str:
+        listed = suite_tasks(self.name)
+        lines = [f"{self.name}: {len(listed)} tasks x {INIT_STATES} init states"]
+        lines += [f"  {listed[i].task_id:2d}  {listed[i].language}"
+                  for i in task_ids(self.name, cfg.tasks)]
+        return "\n".join(lines)
+
+    def full_counts(self) -> dict[str, int]:
+        # LIBERO's task counts, known without importing LIBERO (the report needs no simulator)
+        return {self.name: (90 if self.name == "libero_90" else 10) * INIT_STATES}
+
+
+LIBERO_SPATIAL = LiberoSuite("libero_spatial")
+LIBERO_OBJECT = LiberoSuite("libero_object")
+LIBERO_GOAL = LiberoSuite("libero_goal")
+LIBERO_10 = LiberoSuite("libero_10")
+LIBERO_90 = LiberoSuite("libero_90")

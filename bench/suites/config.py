@@ -1,4 +1,5 @@
-"""RunConfig: everything that changes results (the manifest's ``config``)."""
+"""RunConfig: everything that changes results (the manifest's ``config``; a resume requires
+equality)."""
 
 from __future__ import annotations
 
@@ -6,14 +7,19 @@ import dataclasses
 from typing import Any
 
 from bench.core.errors import BenchError
-from bench.core.vocab import get_protocol
+from bench.core.spec import short_hash
+from bench.core.vocab import canonical_suite, get_protocol
+from bench.suites.base import SuiteOptions
 
 DEFAULT_SEED = 42
 
 
 @dataclasses.dataclass(frozen=True)
 class RunConfig:
-    """Everything that changes results (it is the manifest's ``config``; resume requires equality)."""
+    """What a run is: policy, suite and its typed options, seeds, tasks, protocol overrides.
+
+    ``options`` is the suite's options dataclass (None: its defaults). ``as_dict`` is the
+    manifest's form, the suite options under ``extra`` as 0.4.0 wrote them."""
 
     policy: str
     suite: str
@@ -27,7 +33,7 @@ class RunConfig:
     replan_steps: int | None = None
     image_size: int = 256
     perturb: tuple = ()  # ((name, params), ...)
-    extra: dict = dataclasses.field(default_factory=dict)  # suite-specific options (libero_plus)
+    options: SuiteOptions | None = None
 
     def __post_init__(self):
         if not self.seeds:
@@ -45,17 +51,34 @@ class RunConfig:
         if not 16 <= self.image_size <= 1024:
             raise BenchError(f"--image-size must be in 16..1024, got {self.image_size}")
         get_protocol(self.protocol)
+        from bench.suites import get_suite
+
+        suite = get_suite(self.suite)
+        if self.options is None:
+            object.__setattr__(self, "options", suite.options())
+        elif not isinstance(self.options, suite.options_type):
+            raise BenchError(f"suite {suite.name} takes {suite.options_type.__name__}, got "
+                             f"{type(self.options).__name__}")
 
     def as_dict(self) -> dict[str, Any]:
-        d = dataclasses.asdict(self)
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "options"}
+        d["policy_config"] = dict(self.policy_config)
         d["seeds"] = list(self.seeds)
         d["tasks"] = list(self.tasks) if self.tasks is not None else None
         d["perturb"] = [[n, p] for n, p in self.perturb]
+        d["extra"] = self.options.as_extra()
         return d
+
+    def default_out(self) -> str:
+        """results/<policy>_<suite>_<hash of the config>: the same command resumes the same dir
+        (and --shard I/N processes started apart meet in one); another config gets another."""
+        import re
+
+        return "results/{}_{}_{}".format(re.sub(r"[^A-Za-z0-9._-]", "_", self.policy),
+                                         canonical_suite(self.suite), short_hash(self.as_dict(), 8))
 
     def resolved_protocol(self, task_suite: str) -> tuple[int, int, int]:
         p = get_protocol(self.protocol)
         return (self.max_steps or p.limit(task_suite),
                 p.wait_steps if self.wait_steps is None else self.wait_steps,
                 self.replan_steps or p.replan_steps)
-
