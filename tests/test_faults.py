@@ -278,7 +278,7 @@ def test_a_worker_outlives_nothing_but_its_own_parent():
     """die_with_parent compares with the parent's pid it was given, so a worker of a `bench run`
     that is PID 1 (a container without an init) keeps running, and one whose parent is gone
     exits at once."""
-    code = ("import os, sys; from bench.worker import die_with_parent; "
+    code = ("import os, sys; from bench.execution.worker import die_with_parent; "
             "die_with_parent(int(sys.argv[1])); print('alive')")
     ok = subprocess.run([sys.executable, "-c", code, str(os.getpid())], cwd=ROOT,
                         capture_output=True, text=True, timeout=60)
@@ -294,10 +294,11 @@ def test_a_row_left_in_a_dead_workers_pipe_counts(tmp_path):
     import collections
     import multiprocessing as mp
 
-    from bench.core.config import RunConfig
-    from bench.suites.libero import plan
+    from bench.suites.config import RunConfig
+    from bench.suites import plan
     from bench.execution.rundir import RunDir, read_rows
-    from bench.execution.runner import ExecOptions, LocalExecutor, Progress, Summary
+    from bench.execution.base import ExecOptions, Progress, Summary
+    from bench.execution.local import LocalExecutor
     from bench.execution.worker import base_row
 
     cfg = RunConfig(policy="random", suite="libero_goal", tasks=(2,), episodes_per_task=1)
@@ -330,8 +331,8 @@ def test_an_unreadable_init_state_file_is_the_episodes_error_not_a_dead_worker(t
     worker lives on, instead of dying with a traceback read as 'process died'."""
     import dataclasses
 
-    from bench.core.config import RunConfig
-    from bench.suites.libero import plan
+    from bench.suites.config import RunConfig
+    from bench.suites import plan
     from bench.execution.worker import Worker
 
     bad = tmp_path / "task.pruned_init"
@@ -341,5 +342,5 @@ def test_an_unreadable_init_state_file_is_the_episodes_error_not_a_dead_worker(t
                                init_states_file=str(bad))
     w = Worker("noop", {}, "openpi")
     st = w.start(spec, 1)
-    assert st["row"]["status"] == "error" and st["obs"] is None
-    assert st["row"]["error"].startswith(f"reset: cannot load init states {bad}")
+    assert st.row["status"] == "error" and st.obs is None
+    assert st.row["error"].startswith(f"reset: cannot load init states {bad}")

@@ -74,9 +74,10 @@ def test_workers_are_spread_over_the_gpus_and_a_replacement_takes_the_free_one(
         tmp_path, monkeypatch, capsys):
     """Under a renderer that does not read CUDA_VISIBLE_DEVICES (here: the executor is told
     OSMesa), the real worker processes are each given one GPU of the pool."""
-    from bench.core.config import RunConfig
+    from bench.suites.config import RunConfig
     from bench.execution.rundir import RunDir
-    from bench.execution.runner import ExecOptions, LocalExecutor, Summary
+    from bench.execution.base import ExecOptions, Summary
+    from bench.execution.local import LocalExecutor
 
     monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "4,6")
     monkeypatch.delenv("MUJOCO_EGL_DEVICE_ID", raising=False)
@@ -111,10 +112,11 @@ def test_workers_are_spread_over_the_gpus_and_a_replacement_takes_the_free_one(
 
 
 def test_no_spreading_without_several_gpus_or_for_ray(tmp_path, monkeypatch, capsys):
-    from bench.core.config import RunConfig
+    from bench.suites.config import RunConfig
     from bench.execution.ray_executor import RayExecutor
     from bench.execution.rundir import RunDir
-    from bench.execution.runner import ExecOptions, LocalExecutor, Summary
+    from bench.execution.base import ExecOptions, Summary
+    from bench.execution.local import LocalExecutor
 
     cfg = RunConfig(policy="random", suite="libero_goal", tasks=(2,), episodes_per_task=1)
     rd = RunDir(tmp_path / "r")
@@ -139,7 +141,7 @@ def test_a_nodes_processes_claim_its_gpus_in_turn(tmp_path):
     import sys
 
     where = str(tmp_path / "claims")
-    code = ("import sys, time; from bench.render import claim_device; "
+    code = ("import sys, time; from bench.sim.render import claim_device; "
             f"print(claim_device([0, 2], {where!r}), flush=True); sys.stdin.read()")
     procs = []
 

@@ -12,6 +12,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from bench.core.errors import BenchError
@@ -497,3 +498,43 @@ def test_an_actor_that_died_idle_costs_no_attempt(tmp_path, ray_cluster):
     assert "before it began an episode" in err[0], err
     assert "warning: gave up replacing a Ray worker: worker 1 " in p.stderr, p.stderr
     assert not out.exists()  # no row of any kind: the run dir it made is removed
+
+
+def test_traces_and_recordings_reach_a_run_dir_the_actors_cannot_see(tmp_path, ray_cluster):
+    """The driver runs in its own mount namespace, its run dir on a tmpfs there that the actors
+    cannot see: what reaches it came through the row stream."""
+    common = ["run", "--policy", "random", "--suite", "libero_goal", "--tasks", "2",
+              "--episodes-per-task", "2", "--record", "rerun", *FAST]
+    local = tmp_path / "local"
+    run_bench(*common, "--out", str(local), check=True)
+    private, copy = tmp_path / "private", tmp_path / "copy"
+    private.mkdir()
+    out = private / "r"
+    scratch = Path(tempfile.gettempdir())
+    before = set(scratch.glob("bench-videos-*"))
+    cmd = bench_cmd(*common, "--out", str(out), "--executor", "ray",
+                    "--ray-address", ray_cluster, "--workers", "2")
+    script = (f"mount -t tmpfs none {shlex.quote(str(private))} && {shlex.join(cmd)} && "
+              f"cp -a {shlex.quote(str(out))} {shlex.quote(str(copy))}")
+    p = subprocess.run(["unshare", "--map-root-user", "--mount", "sh", "-c", script],
+                       capture_output=True, text=True, timeout=600, cwd=ROOT, env=dict(os.environ))
+    assert p.returncode == 0, p.stderr
+    assert not list(private.rglob("*"))  # the actors' view of the run dir's path: untouched
+    assert "warning" not in p.stderr, p.stderr
+    rs = rows(copy)
+    assert len(rs) == 2 and {r["worker"] for r in rs} == {"0", "1"}
+    assert not any(r["flags"] for r in rs)
+    for sub in ("traces", "recordings"):
+        assert not list((copy / sub / ".partial").iterdir())
+    from bench.sim import traces
+    from bench.sim.recording import entities
+
+    for r in rs:
+        key = r["episode_key"]
+        a, b = traces.load(local, key), traces.load(copy, key)
+        for name in ("action", "eef_pos", "joint_pos", "gripper_qpos", "goal", "done",
+                     "query_step", "chunk_offsets", "chunk_actions"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), name
+        ent = entities(copy / "recordings" / f"{key}.rrd")
+        assert ent["/action"]["rows"] == 8 and ent["/camera/agentview"]["steps"] == {2, 7}
+    assert not set(scratch.glob("bench-videos-*")) - before  # the actors kept no copy

@@ -293,7 +293,7 @@ def test_rows_are_utf8_whatever_the_locale(tmp_path):
     script = tmp_path / "write.py"
     script.write_text(
         "import locale, sys\n"
-        "from bench.results import RunDir\n"
+        "from bench.execution.rundir import RunDir\n"
         "rd = RunDir(sys.argv[1])\n"
         "rd.open({'a': 1}, {})\n"
         "rd.append({'episode_key': 'k', 'policy': 'p', 'suite': 'libero_goal', 'status': 'ok',\n"
@@ -330,7 +330,7 @@ def test_shards_of_two_splits_starting_at_once_do_not_both_run(tmp_path):
     does not block."""
     a = RunDir(tmp_path / "r", shard="shard0of2")
     a.path.mkdir()
-    a._lock()  # what open() holds when it looks for other splits
+    a.locks.take()  # what open() holds when it looks for other splits
     with pytest.raises(BenchError, match=r"shards of another split \(.lock.shard0of2\)"):
         RunDir(tmp_path / "r", shard="shard0of3").open({"a": 1}, {})
     a.close()
@@ -467,12 +467,12 @@ def test_an_out_that_cannot_be_written_is_one_line(tmp_path):
         RunDir(d).open({"a": 1}, {})
     rd = RunDir(tmp_path / "r")
     rd.open({"a": 1}, {})
-    rd._csv.close()
-    rd._csv = open("/dev/full", "a")
+    rd.store._csv.close()
+    rd.store._csv = open("/dev/full", "a")
     with pytest.raises(BenchError, match="No space left on device.*rerun the same command"):
         rd.append(make_row(0))
     rd.close()  # its buffer still holds the row that did not fit: no second error
-    assert rd._lock_fds == []
+    assert rd.locks.fds == []
 
 
 def test_a_whole_run_blocked_by_shards_names_them(tmp_path):
@@ -512,8 +512,8 @@ def test_a_siblings_instant_alone_check_is_not_in_use(tmp_path):
 
     a = RunDir(tmp_path / "r", shard="shard0of2")
     a.open({"a": 1}, {})
-    fd = a._lock_fds[0]
-    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as RunDir._alone does, held longer
+    fd = a.locks.fds[0]
+    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as Locks.alone does, held longer
     threading.Timer(0.3, lambda: fcntl.flock(fd, fcntl.LOCK_SH)).start()
     b = RunDir(tmp_path / "r", shard="shard1of2")
     b.open({"a": 1}, {})
@@ -587,13 +587,14 @@ def test_an_edited_classification_file_is_refused_on_resume(tmp_path):
     and a resume after an edit is refused, the rows untouched."""
     import hashlib
 
-    from bench.core.config import RunConfig
+    from bench.suites.config import RunConfig
     from bench.execution.runner import input_fingerprint
+    from bench.suites.liberoplus import LiberoPlusOptions as Opts
     from tests.helpers import write_official_classification
 
     cls = tmp_path / "classification.json"
     write_official_classification(cls)
-    cfg = RunConfig(policy="noop", suite="libero_plus", extra={"classification": str(cls)})
+    cfg = RunConfig(policy="noop", suite="libero_plus", options=Opts(classification=str(cls)))
     fp = input_fingerprint(cfg)
     assert fp == {"classification_sha256": hashlib.sha256(cls.read_bytes()).hexdigest()}
     assert input_fingerprint(RunConfig(policy="noop", suite="libero_plus")) == {}
@@ -607,8 +608,8 @@ def test_an_edited_classification_file_is_refused_on_resume(tmp_path):
         RunDir(tmp_path / "r").open({"a": 1}, {"fingerprint": input_fingerprint(cfg)})
     assert (tmp_path / "r" / "episodes.csv").read_bytes() == before
     with pytest.raises(BenchError, match="--classification .* cannot be read"):
-        input_fingerprint(RunConfig(policy="noop", suite="libero_plus",
-                                    extra={"classification": str(tmp_path / "gone.json")}))
+        input_fingerprint(RunConfig(policy="noop", suite="libero_plus", options=Opts(
+            classification=str(tmp_path / "gone.json"))))
 
 
 def test_a_file_with_other_columns_is_not_appended_to(tmp_path):
@@ -627,3 +628,80 @@ def test_a_file_with_other_columns_is_not_appended_to(tmp_path):
     with pytest.raises(BenchError, match="has other columns than this version writes"):
         RunDir(tmp_path / "r").open({"a": 1}, {})
     assert path.read_bytes() == before
+
+
+def write_old(path, rows, n=28):
+    """A rows file as a version that wrote only the first ``n`` columns wrote it."""
+    import csv
+    import io
+
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(COLUMNS[:n])
+    for r in rows:
+        w.writerow(["" if r.get(c) is None else r.get(c) for c in COLUMNS[:n]])
+    path.write_bytes(buf.getvalue().encode())
+
+
+def test_an_older_versions_files_gain_the_new_header_their_rows_untouched(tmp_path, capsys):
+    """A whole run upgrades every rows file of the dir (its shards' and attempts too) under its
+    lock; the rows' bytes stay; old rows read with the new fields empty, new rows beside them
+    with theirs; and a row with a count of fields no version wrote is still corrupt."""
+    from bench.execution.rows import SCHEMAS
+
+    assert SCHEMAS[0] == 28 and SCHEMAS[-1] == len(COLUMNS) and COLUMNS[28] == "end_reason"
+    rd = RunDir(tmp_path / "r")
+    rd.open({"a": 1}, {})
+    rd.close()
+    d = tmp_path / "r"
+    files = {"episodes.csv": [make_row(0)], "attempts.csv": [make_row(9)],
+             "episodes.shard0of2.csv": [make_row(1)], "attempts.shard1of2.csv": []}
+    for name, rs in files.items():
+        write_old(d / name, rs)
+    before = {name: (d / name).read_bytes() for name in files}
+    rd = RunDir(d)
+    done = rd.open({"a": 1}, {})
+    assert set(done) == {"key0", "key1"} and done["key0"]["end_reason"] == ""
+    rd.append({**make_row(2), "end_reason": "max_steps", "goal_final": 0.5, "goal_best": 1.0,
+               "goal_held": "On(a,b);In(c,d_region)"})
+    rd.close()
+    assert "was written by an older version (28 columns)" in capsys.readouterr().err
+    for name in files:
+        head, _, body = (d / name).read_bytes().partition(b"\n")
+        assert head == ",".join(COLUMNS).encode(), name
+        assert body.startswith(before[name].partition(b"\n")[2]), name
+    rows = read_rows(d / "episodes.csv")
+    assert [r["episode_key"] for r in rows] == ["key0", "key2"]
+    assert all(list(r) == COLUMNS for r in rows)
+    assert [r["goal_final"] for r in rows] == ["", "0.5"]
+    assert rows[1]["goal_held"] == "On(a,b);In(c,d_region)" and rows[0]["goal_held"] == ""
+    # 30 fields: no version wrote that many, so it is a corrupt line, not an old row
+    with open(d / "episodes.csv", "a") as f:
+        f.write(format_row(make_row(3)).rsplit(",", 2)[0] + "\n")
+    with pytest.raises(BenchError, match="episodes.csv:4 has the wrong number of fields"):
+        read_rows(d / "episodes.csv")
+
+
+def test_a_shard_upgrades_its_own_files_and_a_refused_start_none(tmp_path):
+    """A shard holds only its own files (its siblings may be appending to theirs); a start
+    refused (another config) changes nothing, the old header included."""
+    rd = RunDir(tmp_path / "r")
+    rd.open({"a": 1}, {})
+    rd.close()
+    d = tmp_path / "r"
+    (d / "episodes.csv").unlink()
+    (d / "attempts.csv").unlink()
+    write_old(d / "episodes.shard0of2.csv", [make_row(0)])
+    write_old(d / "episodes.shard1of2.csv", [make_row(1)])
+    sibling = (d / "episodes.shard1of2.csv").read_bytes()
+    with pytest.raises(SpecMismatch):
+        RunDir(d, shard="shard0of2").open({"a": 2}, {})
+    assert (d / "episodes.shard0of2.csv").read_bytes().startswith(b",".join(
+        c.encode() for c in COLUMNS[:28]) + b"\n")
+    rd = RunDir(d, shard="shard0of2")
+    done = rd.open({"a": 1}, {})
+    rd.close()
+    assert set(done) == {"key0", "key1"}  # the sibling's old rows are read too
+    assert (d / "episodes.shard0of2.csv").read_bytes().partition(b"\n")[0] == \
+        ",".join(COLUMNS).encode()
+    assert (d / "episodes.shard1of2.csv").read_bytes() == sibling

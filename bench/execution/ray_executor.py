@@ -1,257 +1,93 @@
 """The same episode plan on a Ray cluster; rows stream back into the same run dir.
 
-Env workers are Ray actors (each with its own GL context, scenes and, by default, its own policy).
-With ``ray_policy_actors=N`` the policy lives in N policy actors instead (one GPU each where the
-cluster has GPUs) and env actors call them: the layout for in-process WAMs. Every actor reports
-its environment fingerprint (package versions, renderer); a mismatch with the driver, which
-wrote the manifest, is refused before any episode runs, so rows never mix environments. The GL
-implementation ("gl") is the actors' own, not the driver's (a head node without a GPU may drive
-GPU workers): the first actor records it in the manifest and every other one must match it.
-With --video an env actor records into a folder of its own node and sends each finished video
-with its row: the driver, the run dir's only writer, saves it (no shared filesystem needed).
+Env workers are Ray actors (each with its own GL context, scenes and, by default, its own policy;
+``bench.execution.ray_actors``). With ``ray_policy_actors=N`` the policy lives in N policy actors
+instead (one GPU each where the cluster has GPUs) and env actors call them: the layout for
+in-process WAMs. Every actor reports its environment fingerprint (package versions, renderer); a
+mismatch with the driver, which wrote the manifest, is refused before any episode runs, so rows
+never mix environments. The GL implementation ("gl") is the actors' own, not the driver's (a head
+node without a GPU may drive GPU workers): the first actor records it in the manifest and every
+other one must match it. With --video an env actor records into a folder of its own node and
+sends each finished video with its row: the driver, the run dir's only writer, saves it (no
+shared filesystem needed). Importing this module does not import Ray.
 """
 
 from __future__ import annotations
 
-import collections
-import os
 import sys
-import tempfile
 import time
 
-from bench.core.errors import BenchError, PolicyActorLost, RunStopped
+from bench.core.errors import BenchError
 from bench.core.provenance import check_fingerprint, fingerprint
-from bench.execution.runner import LocalExecutor, Progress
+from bench.execution.base import Executor
+from bench.execution.ray_actors import remote_classes
+from bench.execution.ray_cluster import START_TIMEOUT_S, connect, startup_error
 
 
-def _actor_classes(ray):
-    @ray.remote
-    class EnvActor:
-        def __init__(self, args, wid, policy_actor=None):
-            os.environ.update(args.get("env", {}))
-            from bench.sim.render import setup_gl
-            from bench.execution.worker import Worker
+class RayExecutor(Executor):
+    """The shared scheduling, retries and single writer of ``Executor``; Ray actors in place of
+    processes."""
 
-            setup_gl(claim_gpu=True)
-            policy = ActorPolicy(policy_actor, args["policy"]) if policy_actor else None
-            # --video: recorded here, on this node, and sent to the driver with the row (the
-            # recorder makes the folder; it is removed again once empty)
-            self.folder = None
-            if args.get("video_dir"):
-                from bench.sim.video import NodeFolder
-
-                self.folder = NodeFolder(tempfile.gettempdir(), wid)
-                self.folder.sweep()  # what actors killed mid-episode on this node left
-            self.worker = Worker(args["policy"], args["policy_config"], args["protocol"],
-                                 self.folder.path if self.folder else None,
-                                 args.get("hard_reset", False),
-                                 args.get("render_every_step", False), wid, policy=policy)
-
-        def fingerprint(self):
-            from bench.sim.render import gl_info
-
-            return fingerprint(gl_info())
-
-        def policy_identity(self):
-            from bench.core.provenance import policy_identity
-
-            p = self.worker.policy
-            # a shared policy: described by its actor, where it loaded its files
-            return p.identity() if isinstance(p, ActorPolicy) else policy_identity(p)
-
-        def run_batch(self, items):
-            """A generator: Ray streams each row to the driver as its episode ends, so an
-            actor lost later in the batch costs only the episodes still running. It first says
-            it has begun (the local worker's "start"): an actor that dies before that, dead or
-            unreachable when it was handed the batch, ran nothing of it."""
-            from bench.core.spec import EpisodeSpec
-
-            yield {"batch_started": len(items)}
-            specs = [(EpisodeSpec.from_dict(d), a) for d, a in items]
-            by_key = {s.episode_key: s for s, _ in specs}
-            try:
-                for row in self.worker.iter_batch(specs):
-                    yield self.with_video(row, by_key[row["episode_key"]])
-            except PolicyActorLost as e:  # the driver restarts the policy actor and this one
-                yield {"policy_actor_lost": str(e)}
-            except RunStopped as e:  # every later episode would fail the same way
-                yield {"run_stopped": str(e)}
-
-        def remove_folder(self):
-            """At the end of a run, before the driver kills this actor (no exit hooks run)."""
-            if self.folder:
-                self.folder.remove()
-
-        def with_video(self, row, spec):
-            """The row, with its finished video's bytes (taken off this node) as "_video"."""
-            if not self.folder:
-                return row
-            try:
-                return self._take_video(row, spec)
-            finally:
-                self.folder.tidy()  # once empty (a batch-mate may still be recording)
-
-        def _take_video(self, row, spec):
-            if row["status"] != "ok" or "video_lost" in row.get("flags", ""):
-                return row
-            from pathlib import Path
-
-            from bench.sim.video import video_name
-
-            path = Path(self.folder.path) / video_name(spec, bool(int(row["success"])))
-            try:
-                data = path.read_bytes()
-                path.unlink()
-            except OSError as e:  # recorded, then gone: lost, as a video that failed to write
-                self.worker.video_lost(row, e)
-                return row
-            return {**row, "_video": data}
-
-    @ray.remote
-    class PolicyActor:
-        def __init__(self, name, config):
-            from policies import make_policy
-
-            self.policy = make_policy(name, config)
-
-        def call(self, method, *args):
-            try:
-                return getattr(self.policy, method)(*args)
-            except RunStopped as e:  # a BaseException would end this actor: hand it over
-                return _Stopped(e.message)
-
-        def identity(self):
-            from bench.core.provenance import policy_identity
-
-            return policy_identity(self.policy)
-
-        def fingerprint(self):
-            from bench.sim.render import gl_info
-
-            return fingerprint(gl_info())
-
-    return EnvActor, PolicyActor
-
-
-class _Stopped:
-    """A RunStopped raised inside a policy actor, carried back to the env actor as a value."""
-
-    def __init__(self, message: str):
-        self.message = message
-
-
-class ActorPolicy:
-    """A policy proxy inside an env actor: every call goes to a shared policy actor."""
-
-    def __init__(self, actor, name):
-        import ray
-
-        from policies import policy_class
-
-        self._ray, self._actor = ray, actor
-        cls = policy_class(name)
-        self.name, self.protocol, self.image_size = cls.name, cls.protocol, cls.image_size
-        self.needs_images, self.batched = cls.needs_images, cls.batched
-
-    def _call(self, method, *args):
-        try:
-            out = self._ray.get(self._actor.call.remote(method, *args))
-        except self._ray.exceptions.RayActorError as e:
-            raise PolicyActorLost(first_line(e)) from None
-        if isinstance(out, _Stopped):  # raised in the policy actor: stop the run from here
-            raise RunStopped(out.message)
-        return out
-
-    def reset(self, episode):
-        return self._call("reset", episode)
-
-    def act(self, obs):
-        return self._call("act", obs)
-
-    def act_batch(self, observations):
-        return self._call("act_batch", observations)
-
-    def metadata(self):
-        return self._call("metadata")
-
-    def identity(self):
-        """bench.worker.policy_identity taken in the policy actor: the checkpoint it names is
-        fingerprinted on the node that loaded it (an env actor's node may not have the file)."""
-        return self._ray.get(self._actor.identity.remote())
-
-    def close(self):
-        pass
-
-
-class RayExecutor(LocalExecutor):
-    """Reuses the local executor's grouping, retries and single writer; actors replace processes."""
-
-    spreads_gpus = False
-
-    def run(self, todo) -> None:
-        try:
-            import ray
-        except ImportError:
-            raise BenchError("--executor ray needs Ray: pip install 'ray[default]'") from None
-        if not ray.is_initialized():
-            if self.opts.ray_address:
-                check_reachable(self.opts.ray_address)
-                try:
-                    ray.init(address=self.opts.ray_address, log_to_driver=False)
-                except Exception as e:  # AuthenticationError, ConnectionError, version mismatch
-                    raise BenchError(f"--ray-address {self.opts.ray_address}: Ray could not "
-                                     f"connect: {first_line(e)}") from None
-            else:
-                ray.init(num_cpus=max(1, self.opts.workers) + int(self.opts.ray_policy_actors or 0),
-                         include_dashboard=False, log_to_driver=False)
-        self.ray = ray
-        self.EnvActor, self.PolicyActor = _actor_classes(ray)
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.actors, self.inflight = {}, {}  # wid -> actor; a batch's stream -> its state
+        self.pending = {}  # wid -> (actor, refs, started): replacements still starting
+        self._state = {}  # wid -> {"scene", "since"}: what the scheduler knows of each actor
         self.policy_actors = []
         self.pol_of = {}  # env actor wid -> the slot of the policy actor it calls
         self.pol_gen, self.gen_of = [], {}  # restarts per policy slot; the one each wid calls
+        self.n_initial = 0  # later wids replace lost ones
+        self.ran = set()  # the env actors that have begun a batch
+
+    def busy_scenes(self, w: dict) -> set:
+        return {st["scene"] for st in self._state.values() if st is not w}
+
+    def run(self, todo) -> None:
+        self.ray = ray = connect(self.opts)
+        self.EnvActor, self.PolicyActor = remote_classes(ray)
         mine = fingerprint()  # the driver renders nothing: "gl" comes from the actors
         self.start_policy_actors(int(self.opts.ray_policy_actors or 0), mine)
-        self.groups = collections.OrderedDict()
-        for s in todo:
-            self.groups.setdefault(s.scene, collections.deque()).append(s)
-        self.progress = Progress(len(todo), self.opts.quiet)
-        self.actors, self.inflight = {}, {}
-        self.pending = {}  # wid -> (actor, refs, started): replacements still starting
-        self._state, self.last_loss = {}, ""
-        self.n_initial = max(1, min(self.opts.workers, len(todo)))  # later wids replace lost ones
-        self.ran = set()  # the env actors that have begun a batch
-        remaining = len(todo)
+        self.queue(todo)
+        self.n_initial = max(1, min(self.opts.workers, len(todo)))
         try:
             for i in range(self.n_initial):
                 self.admit(*self.start_actor(i), mine)
-            while remaining:
-                for wid in list(self.actors):
-                    if wid not in {v["wid"] for v in self.inflight.values()}:
-                        self.dispatch(wid)
-                if not self.inflight and not self.pending:
-                    break
-                if self.inflight:  # until a row (or a loss) comes back, or a second
-                    ray.wait(list(self.inflight), num_returns=1, timeout=1.0)
-                else:  # every worker lost, replacements starting
-                    time.sleep(0.5)
-                remaining -= self.drain(mine)
-                remaining -= self.watchdog(mine)
-                self.check_pending(mine)
-                if remaining and not self.actors and not self.pending:
-                    raise BenchError(
-                        f"every Ray env worker was lost and none could be replaced "
-                        f"({self.last_loss}); {remaining} episodes were not run; the rows so far "
-                        "are kept: fix the cluster and rerun the same command to resume")
+            self.loop(len(todo), mine)
         finally:
-            if not self.inflight and self.actors:  # idle: each removes its node folder first
-                try:
-                    ray.get([a.remove_folder.remote() for a in self.actors.values()], timeout=10)
-                except Exception:  # noqa: BLE001 - left for the next actor there to sweep
-                    pass
-            for a in [*self.actors.values(), *(p[0] for p in self.pending.values())]:
-                ray.kill(a)
-            for a in self.policy_actors:
-                ray.kill(a)
+            self.stop_actors()
+
+    def loop(self, remaining: int, mine: dict) -> None:
+        """Hand out batches and take rows until every spec is settled."""
+        while remaining:
+            for wid in list(self.actors):
+                if wid not in {v["wid"] for v in self.inflight.values()}:
+                    self.dispatch(wid)
+            if not self.inflight and not self.pending:
+                break
+            if self.inflight:  # until a row (or a loss) comes back, or a second
+                self.ray.wait(list(self.inflight), num_returns=1, timeout=1.0)
+            else:  # every worker lost, replacements starting
+                time.sleep(0.5)
+            remaining -= self.drain(mine)
+            remaining -= self.watchdog(mine)
+            self.check_pending(mine)
+            if remaining and not self.actors and not self.pending:
+                raise BenchError(
+                    f"every Ray env worker was lost and none could be replaced "
+                    f"({self.last_loss}); {remaining} episodes were not run; the rows so far "
+                    "are kept: fix the cluster and rerun the same command to resume")
+
+    def stop_actors(self) -> None:
+        ray = self.ray
+        if not self.inflight and self.actors:  # idle: each removes its node folder first
+            try:
+                ray.get([a.remove_folder.remote() for a in self.actors.values()], timeout=10)
+            except Exception:  # noqa: BLE001 - left for the next actor there to sweep
+                pass
+        for a in [*self.actors.values(), *(p[0] for p in self.pending.values())]:
+            ray.kill(a)
+        for a in self.policy_actors:
+            ray.kill(a)
 
     def new_policy_actor(self):
         """One shared policy actor: 1 CPU, and 1 GPU where the cluster has GPUs."""
@@ -380,10 +216,6 @@ class RayExecutor(LocalExecutor):
             self.inflight[gen] = {"wid": wid, "left": {s.episode_key: s for s in batch},
                                   "started": now, "since": now, "begun": False}
 
-    def next_spec(self, w):  # LocalExecutor.next_spec looks at self.workers for busy scenes
-        self.workers = {i: st for i, st in self._state.items() if st is not w}
-        return super().next_spec(w)
-
     def collect(self, gen, mine) -> int:
         """Take the next row a batch has streamed back (or how it ended)."""
         st = self.inflight[gen]
@@ -425,7 +257,23 @@ class RayExecutor(LocalExecutor):
             lost = publish(self.args["video_dir"], spec, bool(int(item["success"])), video)
             if lost:
                 Worker.video_lost(item, lost)
+        self.publish_sides(spec, item)
         return self.record(spec, item)
+
+    def publish_sides(self, spec, item: dict) -> None:
+        """The trace and recording an actor sent with its row, saved in the run dir before the
+        row (by way of .partial, fsynced, renamed); one that cannot be saved flags the row."""
+        from bench.sim.recording import recording_name
+        from bench.sim.traces import publish, side_lost, trace_name
+
+        for field, arg, name_of, flag in (("_trace", "traces_dir", trace_name, "trace_lost"),
+                                          ("_recording", "record_dir", recording_name,
+                                           "recording_lost")):
+            data = item.pop(field, None)
+            if data is not None:
+                lost = publish(self.args[arg], name_of(spec.episode_key), data)
+                if lost:
+                    side_lost(item, {flag: lost})
 
     def restart_policy_actor(self, wid: int, why: str, mine: dict) -> int:
         """The policy actor env actor ``wid`` calls is gone: start a new one in its slot, once
@@ -492,8 +340,7 @@ class RayExecutor(LocalExecutor):
         start cannot loop, the run stops with one line once no worker is left. Returns 0."""
         for s in reversed(batch):  # one scene; back in its order, ahead of the rest
             self.attempts[s.episode_key] -= 1
-            self.groups.setdefault(s.scene, collections.deque()).appendleft(s)
-            self.groups.move_to_end(s.scene, last=False)
+            self.put_back(s)
         if wid in self.ran or wid < self.n_initial:
             return self.lost(wid, [], time.time(), reason, None)
         self.ray.kill(self.actors.pop(wid))
@@ -514,48 +361,3 @@ class RayExecutor(LocalExecutor):
             print(f"warning: replacing Ray worker {wid} with {new[0]}: {reason}",
                   file=sys.stderr)
         return settled
-
-
-#: how long an env actor may take to be placed and load its policy before the run gives up
-#: (BENCH_RAY_START_TIMEOUT_S overrides it)
-_t = os.environ.get("BENCH_RAY_START_TIMEOUT_S", "600")
-START_TIMEOUT_S = int(_t) if _t.isdigit() and int(_t) > 0 else 600
-
-
-def check_reachable(address: str, timeout: float = 10.0) -> None:
-    """Fail in seconds, not minutes of Ray's retries, when HOST:PORT does not answer."""
-    import socket
-
-    hostport = address.split("://", 1)[-1]
-    host, sep, port = hostport.rpartition(":")
-    if not sep or not port.isdigit():
-        return  # "auto" and other forms: Ray resolves them
-    try:
-        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout).close()
-    except OSError as e:
-        raise BenchError(f"--ray-address {address}: nothing answers there ({e.strerror or e}); "
-                         "start the head with `ray start --head --port=PORT` or fix the "
-                         "address") from None
-
-
-def first_line(e: BaseException) -> str:
-    """An exception's first non-empty line (Ray's messages span several)."""
-    lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
-    return lines[0] if lines else type(e).__name__
-
-
-def startup_error(text: str) -> str:
-    """The one line that says why a Ray env actor could not start (Ray wraps the traceback)."""
-    import re
-
-    for line in reversed(text.splitlines()):
-        m = re.match(r"\s*(?:bench\.errors\.)?(?:BenchError|DependencyNotInstalled|SpecMismatch)"
-                     r": (.+)", line)
-        if m:
-            return m.group(1)
-    last = [ln.strip() for ln in text.splitlines() if ln.strip()]
-    return f"a Ray worker could not start: {last[-1] if last else 'no reason given'}"
-
-
-def run_ray(cfg, opts, todo, rd, summary, backend) -> None:
-    RayExecutor(cfg, opts, rd, summary, backend).run(todo)
