@@ -4,10 +4,12 @@ import json
 
 import pytest
 
-from bench.reporting import report
-from bench.reporting import stats
 from bench.core.errors import BenchError
 from bench.execution.rundir import COLUMNS, format_row
+from bench.reporting import stats
+from bench.reporting.aggregate import LIBERO_COLS, LIBERO_FULL, PLUS_COLS, PLUS_FULL, build_tables
+from bench.reporting.load import load
+from bench.reporting.render import render
 
 
 def row(policy, suite, seed, success, status="ok", dimension="clean", key=None, plus=False,
@@ -44,12 +46,12 @@ def test_libero_table_mean_over_seeds_and_unweighted_avg(tmp_path):
         rows += [row("p", "libero_object", s, x) for x in succ]
     rows.append(row("p", "libero_object", 1, "", status="error", error="step: boom"))
     d = write(tmp_path, rows, manifest=manifest(len(rows), seeds=[1, 2]))
-    t = report.build_tables(report.load([d]))[0]
+    t = build_tables(load([d]))[0]
     assert t.cell("p", "libero_spatial") == pytest.approx((0.75 + 0.25) / 2)
     assert t.cell("p", "libero_object") == pytest.approx((0.5 + 1.0) / 2)
     assert t.avg("p") == pytest.approx((0.5 + 0.75) / 2)
     assert t.errors["p"]["libero_object"] == 1
-    md = report.render([d])
+    md = render([d])
     # the error row may still become a success or a failure (--retry-errors): provisional
     assert "| p | 50.00\u00a7 | 75.00\u2020\u00a7 | - | - | 62.50*\u2020\u00a7 |" in md
     assert "**finished with 1 error row(s)** (\u2020" in md
@@ -58,7 +60,7 @@ def test_libero_table_mean_over_seeds_and_unweighted_avg(tmp_path):
     assert t.bounds("p", "libero_object") == pytest.approx(((1 / 3 + 1) / 2, (2 / 3 + 1) / 2))
     assert "each number with its error rows all failures \u2013 all successes" in md
     assert "| p | 50.00\u201350.00 | 66.67\u201383.33 | - | - | 58.33\u201366.67* |" in md
-    recs = json.loads(report.render([d], fmt="json"))
+    recs = json.loads(render([d], fmt="json"))
     sp = [r for r in recs if r["column"] == "libero_spatial" and r["seed"] == 1][0]
     assert (sp["successes"], sp["episodes"]) == (3, 4)
     ob = [r for r in recs if r["column"] == "libero_object" and r["seed"] == "mean"][0]
@@ -77,7 +79,7 @@ def test_plus_known_answer(tmp_path):
             rows += [row("pol", "libero_goal", seed, int(i < k), dimension=dim, plus=True)
                      for i in range(n)]
     d = write(tmp_path, rows)
-    t = [t for t in report.build_tables(report.load([d])) if t.title == "LIBERO-Plus"][0]
+    t = [t for t in build_tables(load([d])) if t.title == "LIBERO-Plus"][0]
     for dim, (k, n) in chosen.items():
         assert t.cell("pol", dim) == k / n
     expected_avg = sum(k / n for k, n in chosen.values()) / 7
@@ -85,7 +87,7 @@ def test_plus_known_answer(tmp_path):
     ks = sum(k for k, _ in chosen.values())
     ns = sum(n for _, n in chosen.values())
     assert t.pooled("pol") == (2 * ks, 2 * ns)
-    md = report.render([d])
+    md = render([d])
     assert f"{100 * expected_avg:.2f}" in md and f"{100 * ks / ns:.2f}" in md
 
 
@@ -93,7 +95,7 @@ def test_latest_row_per_key_wins(tmp_path):
     rows = [row("p", "libero_goal", 1, "", status="error", key="same", error="policy: x"),
             row("p", "libero_goal", 1, 1, key="same")]
     d = write(tmp_path, rows)
-    t = report.build_tables(report.load([d]))[0]
+    t = build_tables(load([d]))[0]
     assert t.cell("p", "libero_goal") == 1.0 and t.errors["p"]["libero_goal"] == 0
 
 
@@ -108,9 +110,9 @@ def test_report_refuses_missing_path(tmp_path):
     from bench.core.errors import BenchError
 
     with pytest.raises(BenchError, match="does not exist"):
-        report.render([tmp_path / "nope"])
+        render([tmp_path / "nope"])
     with pytest.raises(BenchError, match="no episodes.csv"):
-        report.render([tmp_path])
+        render([tmp_path])
 
 
 def test_compare_known_answer(tmp_path):
@@ -124,14 +126,14 @@ def test_compare_known_answer(tmp_path):
             r["scene_key"] = f"scene{i}"
             rows.append(r)
     d = write(tmp_path, rows)
-    md = report.render([d], compare=("A", "B"))
+    md = render([d], compare=("A", "B"))
     assert "| camera\u2020 | 6 | 0 | 66.67 | 33.33 | +33.33 |" in md
     assert f"| {stats.mcnemar_p(1, 3):.3g} | 3 | 1 |" in md
     assert stats.mcnemar_p(1, 3) == pytest.approx(0.625)
     from bench.core.errors import BenchError
 
     with pytest.raises(BenchError, match="no ok rows for policy 'C'"):
-        report.render([d], compare=("A", "C"))
+        render([d], compare=("A", "C"))
 
 
 def manifest(n_planned, policy="p", **config):
@@ -142,32 +144,32 @@ def manifest(n_planned, policy="p", **config):
 
 
 def test_unfinished_run_is_marked_provisional_everywhere(tmp_path):
-    rows = [row("p", "libero_goal", 42, 1, dimension=d, plus=True) for d in report.PLUS_COLS]
+    rows = [row("p", "libero_goal", 42, 1, dimension=d, plus=True) for d in PLUS_COLS]
     d = write(tmp_path, rows, manifest=manifest(20060, suite="libero_plus",
                                               extra={"prompt_source": "official"}))
-    md = report.render([d], reference="paper")
+    md = render([d], reference="paper")
     assert "/run | p | libero_plus | 42 | 7 / 20060 | 0 | **incomplete** (\u2020) |" in md
     assert "| p | 100.00\u2020\u00a7 | 100.00\u2020\u00a7 |" in md and "| 100.00\u2020\u00a7 | 100.00\u2020\u00a7 |" in md
     assert "| p | measured | 100.00\u2020\u00a7 |" in md  # beside the paper's numbers too
     assert "provisional" in md
-    recs = json.loads(report.render([d], fmt="json"))
+    recs = json.loads(render([d], fmt="json"))
     avg = [r for r in recs if r["column"] == "Avg."][0]
     assert avg["rate"] == 1.0 and avg["final"] is False
     # The same rows as a finished run: no mark, final.
     (d / "manifest.json").write_text(json.dumps(manifest(7, suite="libero_plus")))
-    md = report.render([d])
+    md = render([d])
     assert "\u2020" not in md.split("### LIBERO-Plus")[1] and "| 7 / 7 | 0 | complete |" in md
-    recs = json.loads(report.render([d], fmt="json"))
+    recs = json.loads(render([d], fmt="json"))
     assert [r for r in recs if r["column"] == "Avg."][0]["final"] is True
     # seed 43's run of the same config has started and written no row yet: seed 42's numbers
     # are not yet the mean over the seeds the user asked for
     write(tmp_path, [], "seed43", manifest(7, suite="libero_plus", seeds=[43]))
     write(tmp_path, [], "other", manifest(7, policy="q", suite="libero_plus", seeds=[43]))
-    md = report.render([d, tmp_path / "seed43", tmp_path / "other"])
+    md = render([d, tmp_path / "seed43", tmp_path / "other"])
     assert "| p | 100.00\u2020\u00a7 |" in md and "/seed43 | p | libero_plus | 43 | 0 / 7" in md
-    recs = json.loads(report.render([d, tmp_path / "seed43"], fmt="json"))
+    recs = json.loads(render([d, tmp_path / "seed43"], fmt="json"))
     assert [r for r in recs if r["column"] == "Avg."][0]["final"] is False
-    md = report.render([d, tmp_path / "other"])  # another policy's run: nothing to do with p's
+    md = render([d, tmp_path / "other"])  # another policy's run: nothing to do with p's
     assert "\u2020" not in md.split("### LIBERO-Plus")[1]
     # matched on the identity the labels use: a protocol default spelled out is the same
     # config, another prompt source or mujoco is not (its rows will get a label of their own)
@@ -178,7 +180,7 @@ def test_unfinished_run_is_marked_provisional_everywhere(tmp_path):
     oldmj["fingerprint"]["mujoco"] = "3.1.0"
     write(tmp_path, [], "mujoco", oldmj)
     for name, marked in (("spelled", True), ("official", False), ("mujoco", False)):
-        md = report.render([d, tmp_path / name])
+        md = render([d, tmp_path / name])
         assert ("| p | 100.00\u2020\u00a7 |" in md) is marked, name
         assert "| -\u2020 |" not in md, name
     # the paired comparison of the same numbers says so too
@@ -188,12 +190,12 @@ def test_unfinished_run_is_marked_provisional_everywhere(tmp_path):
     d = tmp_path / "p42"
     q = [dict(r, policy="q", episode_key=r["episode_key"] + "q") for r in rows]
     write(tmp_path, q, "q42", manifest(7, policy="q", suite="libero_plus"))
-    md = report.render([d, tmp_path / "q42", tmp_path / "seed43"], compare=("p", "q"))
+    md = render([d, tmp_path / "q42", tmp_path / "seed43"], compare=("p", "q"))
     assert "| camera\u2020 | 1 | 0 |" in md and "has no row yet" in md
-    assert "| camera | 1 | 0 |" in report.render([d, tmp_path / "q42"], compare=("p", "q"))
+    assert "| camera | 1 | 0 |" in render([d, tmp_path / "q42"], compare=("p", "q"))
     # a column without rows has no subset to say (None), beside one with rows (True)
     write(tmp_path, rows[:1], "camera_only", manifest(1, suite="libero_plus"))
-    recs = {r["column"]: r["subset"] for r in json.loads(report.render(
+    recs = {r["column"]: r["subset"] for r in json.loads(render(
         [tmp_path / "camera_only"], fmt="json")) if r["seed"] == "mean"}
     assert recs["camera"] is True and recs["robot"] is None and recs["Avg."] is True
 
@@ -205,7 +207,7 @@ def test_runs_that_differ_in_config_are_separate_rows_and_copies_are_refused(tmp
     b = [row("p", "libero_spatial", 42, 0, key=f"e{i}") for i in range(4)]
     write(tmp_path, a, "ckA", manifest(4, policy_config={"checkpoint": "/w/a.pt"}))
     write(tmp_path, b, "ckB", manifest(4, policy_config={"checkpoint": "/w/b.pt"}))
-    md = report.render([tmp_path])
+    md = render([tmp_path])
     assert "| p (checkpoint=a.pt) | 100.00\u00a7 |" in md and "| p (checkpoint=b.pt) | 0.00\u00a7 |" in md
     # Runs that differ only in the step limit share episode keys: still never pooled, and the
     # path order does not matter.
@@ -213,17 +215,17 @@ def test_runs_that_differ_in_config_are_separate_rows_and_copies_are_refused(tmp
     write(c, a, "long", manifest(4, max_steps=400))
     write(c, b, "short", manifest(4, max_steps=100))
     for order in ([c / "long", c / "short"], [c / "short", c / "long"]):
-        md = report.render(order)
+        md = render(order)
         assert "| p (max_steps=100) | 0.00\u00a7 |" in md and "| p (max_steps=400) | 100.00\u00a7 |" in md
     # The same run twice (a copy) would double-count: refused.
     write(tmp_path, a, "copy_of_ckA", manifest(4, policy_config={"checkpoint": "/w/a.pt"}))
     with pytest.raises(BenchError, match="is in two run dirs"):
-        report.render([tmp_path / "ckA", tmp_path / "copy_of_ckA"])
+        render([tmp_path / "ckA", tmp_path / "copy_of_ckA"])
 
 
 def test_libero_avg_is_over_the_four_suites_only(tmp_path):
-    rows = [row("p", s, 42, 1) for s in report.LIBERO_COLS] + [row("p", "libero_90", 42, 0)]
-    md = report.render([write(tmp_path, rows, manifest=manifest(5))])
+    rows = [row("p", s, 42, 1) for s in LIBERO_COLS] + [row("p", "libero_90", 42, 0)]
+    md = render([write(tmp_path, rows, manifest=manifest(5))])
     assert "| Policy | Spatial | Object | Goal | Long | Avg. | LIBERO-90 |" in md
     assert "| p | 100.00\u00a7 | 100.00\u00a7 | 100.00\u00a7 | 100.00\u00a7 | 100.00\u00a7 | 0.00\u00a7 |" in md
 
@@ -234,14 +236,14 @@ def test_perturbed_columns_are_the_runs_perturbation_specs(tmp_path):
         for r in rows:
             r["variant"] = json.dumps({"camera": {"azimuth": az + 0.1 * row.n}})  # realised
         write(tmp_path, rows, name, manifest(2, perturb=[["camera", {"azimuth": az}]]))
-    md = report.render([tmp_path])
+    md = render([tmp_path])
     assert "| Policy | Spatial camera:azimuth=5 | Spatial camera:azimuth=60 |" in md
     assert "| p | 100.0 | 0.0 |" in md
 
 
 def test_detail_says_what_the_interval_is_and_has_no_std_for_one_seed(tmp_path):
     rows = [row("p", "libero_goal", 42, int(i < 5)) for i in range(20)]
-    md = report.render([write(tmp_path, rows)], detail=True)
+    md = render([write(tmp_path, rows)], detail=True)
     assert "Wilson 95% of the pooled k/n" in md
     assert "| p | Goal | s42: 25.00 (5/20) | - (one seed) | 5 / 20 | 11.2-46.9 | - (one scene) " \
            "| 0 |" in md
@@ -261,7 +263,7 @@ def test_detail_interval_resamples_scenes_with_their_seeds(tmp_path):
                 r["init_state"] = str(i)
                 out.append(r)
         return out
-    md = report.render([write(tmp_path, rows_of(False), "same")], detail=True)
+    md = render([write(tmp_path, rows_of(False), "same")], detail=True)
     line = next(ln for ln in md.splitlines() if ln.startswith("| p | Goal |"))
     cells = [c.strip() for c in line.split("|")]
     assert cells[5] == "10 / 20" and cells[6] == "29.9-70.1"  # Wilson, pooled
@@ -270,7 +272,7 @@ def test_detail_interval_resamples_scenes_with_their_seeds(tmp_path):
     est_lo, est_hi = stats.cell_interval([x for x in (1,) * 5 + (0,) * 5] * 2,
                                          list(range(10)) * 2, [42] * 10 + [43] * 10)
     assert (100 * est_lo, 100 * est_hi) == pytest.approx((lo, hi), abs=0.051)
-    md2 = report.render([write(tmp_path, rows_of(True), "apart")], detail=True)
+    md2 = render([write(tmp_path, rows_of(True), "apart")], detail=True)
     line2 = next(ln for ln in md2.splitlines() if ln.startswith("| p | Goal |"))
     lo2, hi2 = map(float, line2.split("|")[7].split("-"))
     assert hi2 - lo2 < hi - lo
@@ -315,7 +317,7 @@ def test_compare_mean_over_groups_and_markdown_only(tmp_path):
                 r.update(scene_key=f"{dim}{i}", init_state=str(i))
                 rows.append(r)
     d = write(tmp_path, rows)
-    md = report.render([d], compare=("A", "B"))
+    md = render([d], compare=("A", "B"))
     assert "| all (pooled)\u2020 | 110 | 0 | 9.09 | 0.00 | +9.09 |" in md
     assert "| LIBERO-Plus: mean over the 2 groups (unweighted, as Avg.)\u2020 | 110 | 0 | 50.00 | 0.00 | " \
            "+50.00 | " \
@@ -323,7 +325,7 @@ def test_compare_mean_over_groups_and_markdown_only(tmp_path):
     lo_hi = stats.stratified_bootstrap([[(1, 0), (0, 0)], [(1, 1)]])
     assert lo_hi[0] == pytest.approx(0.25) and lo_hi[1] <= 0.25 <= lo_hi[2]
     with pytest.raises(BenchError, match="markdown tables only"):
-        report.render([d], fmt="csv", compare=("A", "B"))
+        render([d], fmt="csv", compare=("A", "B"))
 
 
 def test_a_version_one_manifest_does_not_record_splits_a_policy(tmp_path):
@@ -333,13 +335,13 @@ def test_a_version_one_manifest_does_not_record_splits_a_policy(tmp_path):
     new["fingerprint"]["torch"] = "2.13.0"  # recorded since 0.2; absent from older manifests
     write(tmp_path, [row("p", "libero_spatial", 42, 1)], "old", manifest(1))
     write(tmp_path, [row("p", "libero_object", 42, 0)], "new", new)
-    md = report.render([tmp_path])
+    md = render([tmp_path])
     assert "| p (versions.torch=2.13.0) | - | 0.00\u00a7 |" in md
     assert "| p (versions.torch=null) | 100.00\u00a7 | - |" in md
     other = manifest(1)
     other["fingerprint"]["mujoco"] = "3.1.0"  # a version both record, and differs: split
     write(tmp_path, [row("p", "libero_goal", 42, 1)], "other", other)
-    md = report.render([tmp_path])
+    md = render([tmp_path])
     assert "| p (versions.mujoco=3.1.0, versions.torch=null) |" in md
     assert "| p (versions.mujoco=3.3.2, versions.torch=null) |" in md
 
@@ -351,7 +353,7 @@ def test_runs_whose_checkpoint_contents_differ_are_separate_rows(tmp_path):
                   manifest(1, policy_config={"checkpoint": "/w/model.pt"}))
         (d / "policy.json").write_text(json.dumps(
             {"name": "p", "files": {"checkpoint": {"size": 10, "sha256_ends": sha}}}))
-    md = report.render([tmp_path])
+    md = render([tmp_path])
     assert "| p (versions.file.checkpoint=aaaa) | 100.00\u00a7 |" in md
     assert "| p (versions.file.checkpoint=bbbb) | 0.00\u00a7 |" in md
 
@@ -364,10 +366,10 @@ def test_seeds_over_different_episodes_are_marked_not_averaged_silently(tmp_path
     write(tmp_path, a, "s42", manifest(2, seeds=[42]))
     write(tmp_path, [row("p", "libero_spatial", 43, 0)], "s43",
           manifest(1, seeds=[43], tasks=[0]))
-    md = report.render([tmp_path])
+    md = render([tmp_path])
     assert "| p | 25.00\u2021\u00a7 | - | - | - | 25.00*\u2021\u00a7 |" in md
     assert "\u2021 its seeds cover different episodes" in md
-    recs = json.loads(report.render([tmp_path], fmt="json"))
+    recs = json.loads(render([tmp_path], fmt="json"))
     cell = [r for r in recs if r["column"] == "libero_spatial" and r["seed"] == "mean"][0]
     assert cell["final"] is False
     # the same two seeds over the same episodes: no mark
@@ -375,7 +377,7 @@ def test_seeds_over_different_episodes_are_marked_not_averaged_silently(tmp_path
     b = [row("p", "libero_spatial", 43, s) for s in (0, 0)]
     b[1]["task_id"] = 1
     write(tmp_path, b, "s43b", manifest(2, seeds=[43]))
-    md = report.render([tmp_path / "s42", tmp_path / "s43b"])
+    md = render([tmp_path / "s42", tmp_path / "s43b"])
     assert "| p | 25.00\u00a7 | - | - | - | 25.00*\u00a7 |" in md and "\u2021" not in md
 
 
@@ -383,10 +385,10 @@ def test_protocol_defaults_spelled_out_or_not_are_one_configuration(tmp_path):
     """--wait-steps 10 on openpi is openpi's default: the two runs are one row (two seeds)."""
     write(tmp_path, [row("p", "libero_goal", 42, 1)], "a", manifest(1, wait_steps=10))
     write(tmp_path, [row("p", "libero_goal", 43, 0)], "b", manifest(1, seeds=[43]))
-    md = report.render([tmp_path])
+    md = render([tmp_path])
     assert "| p | - | - | 50.00\u00a7 | - | 50.00*\u00a7 |" in md
     write(tmp_path, [row("p", "libero_goal", 44, 0)], "c", manifest(1, seeds=[44], wait_steps=0))
-    md = report.render([tmp_path])
+    md = render([tmp_path])
     assert "| p (wait_steps=0) |" in md and "| p (wait_steps=10) |" in md
 
 
@@ -397,7 +399,7 @@ def test_another_server_behind_one_url_is_another_row(tmp_path):
         d = write(tmp_path, [row("remote", "libero_goal", seed, 1)], name,
                   manifest(1, policy="remote", seeds=[seed]))
         (d / "policy.json").write_text(json.dumps({"name": "remote", "server": {"model": model}}))
-    md = report.render([tmp_path])
+    md = render([tmp_path])
     assert '| remote (server={"model":"v1"}) |' in md and '| remote (server={"model":"v2"}) |' in md
 
 
@@ -416,7 +418,7 @@ def test_compare_means_are_per_benchmark_over_avgs_columns(tmp_path):
                 r = row(pol, "libero_goal", 42, wins, dimension=dim, plus=True)
                 r["scene_key"] = f"{dim}{i}"
                 rows.append(r)
-    md = report.render([write(tmp_path, rows)], compare=("A", "B"))
+    md = render([write(tmp_path, rows)], compare=("A", "B"))
     assert "| LIBERO: mean over the 2 groups (unweighted, as Avg.)\u2020 | 8 | 0 | 100.00 | 0.00 | +100.00" in md
     assert "| LIBERO-Plus: mean over the 2 groups (unweighted, as Avg.)\u2020 | 8 | 0 | 100.00 | 0.00 |" in md
     assert "| LIBERO: libero_90\u2020 | 4 | 0 | 0.00 | 100.00 | -100.00 |" in md
@@ -432,7 +434,7 @@ def test_the_environment_that_produced_the_rows_is_reported(tmp_path):
         m["fingerprint"].update(gl=gl, robosuite="1.4.0")
         write(tmp_path, [row("p", "libero_goal", 42, 1, key=f"e-{name}")], name, m)
     write(tmp_path, [row("q", "libero_goal", 42, 1, key="e-old")], "old")
-    md = report.render([tmp_path / n for n in ("cpu1", "gpu", "cpu2", "old")])
+    md = render([tmp_path / n for n in ("cpu1", "gpu", "cpu2", "old")])
     env = md.split("### Environment (what produced the rows)\n")[1].split("\n\n")[0].splitlines()
     assert env[0] == ("| run dirs | mujoco | robosuite | MUJOCO_GL | "
                       "GL (vendor, renderer, version) |")
@@ -450,7 +452,7 @@ def test_the_environment_that_produced_the_rows_is_reported(tmp_path):
     m = manifest(1)
     m["fingerprint"].update(gl=gl_cpu.replace("22.3.6", "23.2.1"), robosuite="1.4.0")
     write(tmp_path, [row("p", "libero_goal", 42, 0, key="e-mesa23")], "mesa23", m)
-    md = report.render([tmp_path / "cpu1", tmp_path / "mesa23"])
+    md = render([tmp_path / "cpu1", tmp_path / "mesa23"])
     table = md.split("### LIBERO success rate")[1].split("\n\n")[0].splitlines()[3:]
     assert [ln.split(" | ")[0] for ln in table] == [
         "| p (versions.gl=...M 15.0.6, 256 bits) / 4.5 Mesa 22.3.6)",
@@ -477,7 +479,7 @@ def test_a_policy_arg_that_names_a_protocol_knob_is_not_hidden_by_it(tmp_path):
     spelled["config"]["policy_config"] = {"wait_steps": 30}
     write(tmp_path, rows_of("a"), "plain", plain)
     write(tmp_path, rows_of("b"), "spelled", spelled)
-    t = report.build_tables(report.load([tmp_path]))[0]
+    t = build_tables(load([tmp_path]))[0]
     assert t.policies() == ["p (policy_config.wait_steps=30)", "p (policy_config.wait_steps=null)"]
     for pol in t.policies():
         assert t.counts[pol]["libero_goal"][42] == [2, 4]  # each scene once per label
@@ -485,11 +487,11 @@ def test_a_policy_arg_that_names_a_protocol_knob_is_not_hidden_by_it(tmp_path):
     write(tmp_path / "bare", rows_of("d"), "two")
     with pytest.raises(BenchError, match="two runs the report cannot tell apart would be counted "
                                          "twice"):
-        report.load([tmp_path / "bare"])
+        load([tmp_path / "bare"])
     write(tmp_path / "copy", rows_of("e"), "one")
     write(tmp_path / "copy", rows_of("e"), "two")
     with pytest.raises(BenchError, match="the same run twice would be counted twice"):
-        report.load([tmp_path / "copy"])
+        load([tmp_path / "copy"])
 
 
 def test_liberoplus_options_split_only_liberoplus_runs(tmp_path):
@@ -506,15 +508,15 @@ def test_liberoplus_options_split_only_liberoplus_runs(tmp_path):
         r["scene_key"] = "g0"
     write(tmp_path, lib[:1], "libero", manifest(1, suite="libero_goal"))
     write(tmp_path, lib[1:], "libero_q", manifest(1, policy="q", suite="libero_goal"))
-    md = report.render([tmp_path], compare=("p", "q"))
+    md = render([tmp_path], compare=("p", "q"))
     assert "| p | - | - | - | 100.00\u00a7 | - | - | - | 100.00*\u00a7 | 100.00*\u00a7 |" in md  # LIBERO-Plus
     assert "| p | - | - | 100.00\u00a7 | - |" in md and "| q | - | - | 0.00\u00a7 | - |" in md  # LIBERO
-    labels = {r["_label"] for r in report.load([tmp_path])}
+    labels = {r["_label"] for r in load([tmp_path])}
     assert labels == {"p", "q"}
     assert "Paired comparison: p - q" in md
     write(tmp_path, plus, "plus_levels", manifest(2, suite="libero_plus", extra={
         "liberoplus_assets": "/data/assets.zip", "classification": "c.json"}))
-    labels = {r["_label"] for r in report.load([tmp_path])}
+    labels = {r["_label"] for r in load([tmp_path])}
     assert labels == {"p", "q", "p (classification=false)", "p (classification=true)"}
 
 
@@ -523,14 +525,14 @@ def test_avg_over_columns_with_different_seeds_is_marked_and_not_final(tmp_path)
     one-seed rate, so it is marked and not final; Pooled over missing dimensions is marked."""
     rows = [row("p", "libero_spatial", s, 1) for s in (42, 43)] + [row("p", "libero_goal", 42, 0)]
     d = write(tmp_path, rows, "lib", manifest(3, seeds=[42, 43]))
-    md = report.render([d])
+    md = render([d])
     assert "| p | 100.00\u00a7 | - | 0.00\u00a7 | - | 50.00*\u2021\u00a7 |" in md
     assert "\u2021 on Avg.: its columns hold different seeds" in md
-    rec = [r for r in json.loads(report.render([d], fmt="json")) if r["column"] == "Avg."][0]
+    rec = [r for r in json.loads(render([d], fmt="json")) if r["column"] == "Avg."][0]
     assert rec["final"] is False
     plus = [row("p", "libero_goal", 42, 1, dimension=dim, plus=True) for dim in ("camera", "noise")]
     d = write(tmp_path, plus, "plus", manifest(2, suite="libero_plus"))
-    md = report.render([d])
+    md = render([d])
     assert "| p | 100.00\u00a7 | - | - | - | - | 100.00\u00a7 | - | 100.00*\u00a7 | 100.00*\u00a7 |" in md
     assert "\\* Avg. and Pooled over the columns present only." in md
 
@@ -541,8 +543,8 @@ def test_an_attempts_file_is_not_read_as_results(tmp_path):
     d = write(tmp_path, [row("p", "libero_goal", 42, 1)])
     (d / "attempts.csv").write_text((d / "episodes.csv").read_text())
     with pytest.raises(BenchError, match="is not an episodes file"):
-        report.render([d / "attempts.csv"])
-    assert "| p |" in report.render([d / "episodes.csv"])
+        render([d / "attempts.csv"])
+    assert "| p |" in render([d / "episodes.csv"])
 
 
 def test_compare_counts_left_out_scenes_and_marks_provisional_groups(tmp_path):
@@ -563,7 +565,7 @@ def test_compare_counts_left_out_scenes_and_marks_provisional_groups(tmp_path):
         b.append(rb)
     write(tmp_path, a, "a", manifest(5, policy="A", suite="libero_plus"))
     write(tmp_path, b, "b", manifest(4, policy="B", suite="libero_plus"))
-    md = report.render([tmp_path], compare=("A", "B"))
+    md = render([tmp_path], compare=("A", "B"))
     assert "| camera\u2020 | 1 | 1 | 100.00 | 0.00 | +100.00 |" in md
     assert "| noise | 2 | 1 | 50.00 | 50.00 | +0.00 |" in md
     assert "| all (pooled)\u2020 | 3 | 2 |" in md
@@ -574,7 +576,7 @@ def test_short_chunks_are_counted_in_the_report(tmp_path):
     rows = [row("p", "libero_goal", 42, 1) for _ in range(3)]
     rows[0]["flags"] = "short_chunk"
     rows[1]["flags"] = "broken_rewrite;short_chunk"
-    md = report.render([write(tmp_path, rows)])
+    md = render([write(tmp_path, rows)])
     assert "Episodes replanned sooner than their protocol" in md and "| p | 2 |" in md
 
 
@@ -583,7 +585,7 @@ def test_the_mean_over_seeds_weighs_seeds_equally_not_episodes(tmp_path):
     0.625, where pooling the six episodes would give 4/6."""
     rows = [row("p", "libero_goal", 1, s) for s in (1, 1, 1, 0)]
     rows += [row("p", "libero_goal", 2, s) for s in (1, 0)]
-    t = report.build_tables(report.load([write(tmp_path, rows, manifest=manifest(
+    t = build_tables(load([write(tmp_path, rows, manifest=manifest(
         6, seeds=[1, 2]))]))[0]
     assert t.cell("p", "libero_goal") == pytest.approx(0.625)
 
@@ -602,14 +604,14 @@ def test_a_seed_of_only_error_rows_is_not_read_as_a_like_seed(tmp_path):
     rows += [plus(43, "", "camera", i, status="error") for i in range(4)]
     rows += [plus(s, 1, "noise", 0) for s in (42, 43)]
     d = write(tmp_path, rows, "a", manifest(10, seeds=[42, 43], suite="libero_plus"))
-    t = [t for t in report.build_tables(report.load([d])) if t.title == "LIBERO-Plus"][0]
+    t = [t for t in build_tables(load([d])) if t.title == "LIBERO-Plus"][0]
     assert t.cell("p", "camera") == 0.5 and not t.final("p")
     assert t.uneven("p", "camera") and not t.uneven("p", "noise")
-    md = report.render([d])
+    md = render([d])
     assert ("| p | 50.00\u2020\u2021\u00a7 | - | - | - | - | 100.00\u00a7 | - | "
             "75.00*\u2020\u2021\u00a7 |") in md
     assert "\u2021 its seeds cover different episodes" in md
-    recs = [r for r in json.loads(report.render([d], fmt="json"))
+    recs = [r for r in json.loads(render([d], fmt="json"))
             if r["table"] == "LIBERO-Plus" and r["column"] == "camera"]
     assert [(r["seed"], r["episodes"], r["errors"], r["final"]) for r in recs[:2]] == [
         (42, 4, 0, False), (43, 0, 4, False)]
@@ -617,9 +619,9 @@ def test_a_seed_of_only_error_rows_is_not_read_as_a_like_seed(tmp_path):
     rows += [plus(43, 1, "camera", 0)] + [plus(43, "", "camera", i, status="error")
                                           for i in (1, 2, 3)]
     d = write(tmp_path, rows, "b", manifest(8, seeds=[42, 43], suite="libero_plus"))
-    t = [t for t in report.build_tables(report.load([d])) if t.title == "LIBERO-Plus"][0]
+    t = [t for t in build_tables(load([d])) if t.title == "LIBERO-Plus"][0]
     assert t.uneven("p", "camera") and t.cell("p", "camera") == pytest.approx(0.75)
-    assert "or error rows in one seed" in report.render([d])
+    assert "or error rows in one seed" in render([d])
 
 
 def test_compare_says_when_pairs_ran_under_different_protocols(tmp_path):
@@ -630,12 +632,12 @@ def test_compare_says_when_pairs_ran_under_different_protocols(tmp_path):
             r = row(pol, "libero_spatial", 42, i % 2)
             r.update(scene_key=f"s{i}", protocol=proto, max_steps=steps)
             rows.append(r)
-    md = report.render([write(tmp_path, rows)], compare=("A", "B"))
+    md = render([write(tmp_path, rows)], compare=("A", "B"))
     assert ("**3 of 3 pairs ran under different conditions**: 3 with A at protocol openpi, "
             "220 steps and B at fastwam, 400 steps.") in md
     for r in rows:
         r.update(protocol="openpi", max_steps="220")
-    md = report.render([write(tmp_path, rows, "same")], compare=("A", "B"))
+    md = render([write(tmp_path, rows, "same")], compare=("A", "B"))
     assert "different conditions" not in md
 
 
@@ -644,19 +646,19 @@ def test_a_partial_last_line_and_repeated_ok_rows_are_said_not_dropped_unseen(tm
     d = write(tmp_path, rows)
     with open(d / "episodes.csv", "a") as f:
         f.write("c,p,libero_goal")  # a row being written, or torn by a kill
-    t = report.build_tables(report.load([d]))[0]
+    t = build_tables(load([d]))[0]
     assert t.cell("p", "libero_goal") == 0.5
     err = capsys.readouterr().err
     assert "ends in a partial line" in err and "not counted" in err
     d = write(tmp_path, rows + [row("p", "libero_goal", 42, 1, key="a")], "twice")
-    t = report.build_tables(report.load([d]))[0]
+    t = build_tables(load([d]))[0]
     assert t.cell("p", "libero_goal") == 0.5  # a copy of a row is counted once
     err = capsys.readouterr().err
     assert "more than one ok row for 1 episode(s) (first: a), each a copy" in err
     # two outcomes for one episode (a merged file): neither may silently stand for it
     d = write(tmp_path, rows + [row("p", "libero_goal", 42, 0, key="a")], "clash")
     with pytest.raises(BenchError, match="ok rows of different outcomes for 1 episode.*first: a"):
-        report.load([d])
+        load([d])
 
 
 def test_the_paper_reference_rows_are_protocol_mds_and_each_avg_is_its_columns_mean():
@@ -706,7 +708,7 @@ def test_compare_pairs_a_scene_across_seeds_as_one_unit(tmp_path):
                 r = row(pol, "libero_goal", seed, s, dimension="camera", plus=True)
                 r.update(scene_key=f"scene{i}-{seed}", init_state=str(i))
                 rows.append(r)
-    md = report.render([write(tmp_path, rows)], compare=("A", "B"))
+    md = render([write(tmp_path, rows)], compare=("A", "B"))
     d, lo, hi = stats.paired_bootstrap([1, 1, 0] * 2, [0, 1, 0] * 2, clusters=[0, 1, 2] * 2)
     assert (lo, hi) != stats.paired_bootstrap([1, 1, 0] * 2, [0, 1, 0] * 2)[1:]
     assert f"| camera\u2020 | 6 | 0 | 66.67 | 33.33 | {100 * d:+.2f} | [{100 * lo:+.2f}, " \
@@ -715,11 +717,11 @@ def test_compare_pairs_a_scene_across_seeds_as_one_unit(tmp_path):
     # a variant's transform realises other values per seed (the variant column): still one scene
     for r in rows:
         r["variant"] = f'{{"light": {{"seed": {r["seed"]}}}}}'
-    assert f"[{100 * lo:+.2f}, {100 * hi:+.2f}] |" in report.render(
+    assert f"[{100 * lo:+.2f}, {100 * hi:+.2f}] |" in render(
         [write(tmp_path, rows, "realised")], compare=("A", "B"))
     # one scene under two seeds: no interval to give
     one = [r for r in rows if r["init_state"] == "0"]
-    assert "| camera\u2020 | 2 | 0 | 100.00 | 0.00 | +100.00 | - (one scene) |" in report.render(
+    assert "| camera\u2020 | 2 | 0 | 100.00 | 0.00 | +100.00 | - (one scene) |" in render(
         [write(tmp_path, one, "one")], compare=("A", "B"))
 
 
@@ -736,8 +738,8 @@ def test_compare_weights_seeds_as_the_report_does(tmp_path):
                     r.update(scene_key=f"{dim}{i}-{seed}", init_state=str(i))
                     rows.append(r)
     d = write(tmp_path, rows)
-    md = report.render([d], compare=("A", "B"))
-    t = next(t for t in report.build_tables(report.load([d])) if t.title == "LIBERO-Plus")
+    md = render([d], compare=("A", "B"))
+    t = next(t for t in build_tables(load([d])) if t.title == "LIBERO-Plus")
     label = next(p for p in t.policies() if p.startswith("A"))
     assert t.cell(label, "camera") == pytest.approx(0.5)
     assert t.cell(label, "noise") == pytest.approx(0.625)
@@ -765,12 +767,12 @@ def test_the_protocol_sizes_behind_the_subset_mark_are_the_official_lists():
     task's 50 init states per LIBERO suite."""
     import collections
 
-    from bench.suites.liberoplus import select
     from bench.sim.libero import suite_tasks
+    from bench.suites.liberoplus import variants
 
-    assert dict(collections.Counter(v["dimension"] for v in select({}, None))) == \
-        report.PLUS_FULL and sum(report.PLUS_FULL.values()) == 10030
-    assert {s: 50 * len(suite_tasks(s)) for s in report.LIBERO_FULL} == report.LIBERO_FULL
+    assert dict(collections.Counter(v["dimension"] for v in variants())) == \
+        PLUS_FULL and sum(PLUS_FULL.values()) == 10030
+    assert {s: 50 * len(suite_tasks(s)) for s in LIBERO_FULL} == LIBERO_FULL
 
 
 def test_a_full_suite_has_no_subset_mark_and_one_init_state_short_has(tmp_path):
@@ -780,12 +782,12 @@ def test_a_full_suite_has_no_subset_mark_and_one_init_state_short_has(tmp_path):
             r = row("p", "libero_goal", 42, int(i < 40))
             r.update(task_id=t, task_name=f"task{t}", init_state=i)
             rows.append(r)
-    md = report.render([write(tmp_path, rows, "full", manifest(500))])
+    md = render([write(tmp_path, rows, "full", manifest(500))])
     assert "| p | - | - | 80.00 | - | 80.00* |" in md and "\u00a7" not in md
-    rec = [r for r in json.loads(report.render([tmp_path / "full"], fmt="json"))
+    rec = [r for r in json.loads(render([tmp_path / "full"], fmt="json"))
            if r["column"] == "libero_goal" and r["seed"] == "mean"][0]
     assert rec["subset"] is False and rec["final"] is True
-    md = report.render([write(tmp_path, rows[:-1], "short", manifest(499))])
+    md = render([write(tmp_path, rows[:-1], "short", manifest(499))])
     assert "| p | - | - | 80.16\u00a7 | - | 80.16*\u00a7 |" in md
 
 
@@ -839,9 +841,9 @@ def test_reference_marks_libero_plus_rows_prompted_otherwise_than_upstream(tmp_p
                                     plus=True)],
                      name="official", manifest=manifest(1, policy="dreamwam", suite="libero_plus",
                                                         extra={"prompt_source": "official"}))
-    text = report.render([clean, official], reference="paper")
+    text = render([clean, official], reference="paper")
     assert "| fastwam | measured, clean prompts \u00b6 |" in text
     assert "| dreamwam | measured |" in text
     assert "rerun with `--prompt-source official`" in text
-    only_official = report.render([official], reference="paper")
+    only_official = render([official], reference="paper")
     assert "\u00b6" not in only_official

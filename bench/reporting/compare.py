@@ -4,23 +4,14 @@ from __future__ import annotations
 
 import collections
 
-from bench.reporting import stats
 from bench.core.errors import BenchError
-from bench.reporting.report import LIBERO_COLS, PARTIAL, PLUS_COLS, _perturbed_column, label_of
+from bench.reporting import stats
+from bench.reporting.aggregate import LIBERO_COLS, PARTIAL, PLUS_COLS, label_of
+from bench.reporting.aggregate import table_column as group_of
 
 #: the groups whose unweighted mean is a report's Avg.: LIBERO's four suites (LIBERO-90 is shown
 #: after Avg., not in it) and LIBERO-Plus's seven dimensions
 AVERAGED = {"LIBERO": LIBERO_COLS, "LIBERO-Plus": PLUS_COLS}
-
-
-def group_of(row: dict) -> tuple[str, str]:
-    """(table, column) as the report files the row: LIBERO-Plus dimension, LIBERO suite, or the
-    Perturbed table's suite + perturbation spec."""
-    if row["suite"] == "libero_plus":
-        return "LIBERO-Plus", row["dimension"]
-    if row["dimension"] == "clean":
-        return "LIBERO", row["task_suite"]
-    return "Perturbed", _perturbed_column(row)
 
 
 def resolve(rows: list[dict], name: str) -> str:
@@ -49,8 +40,8 @@ def scene_of(row: dict) -> tuple:
 def paired(rows: list[dict], a: str, b: str, waiting=()):
     """The pairs per group, and per group the scenes left out (a row on one side only, or an
     error row on either) and whether the group is provisional (a run behind it has not
-    finished, or has no row yet: ``waiting``, report.pending; or an error row may still be
-    retried into a result); and the pairs whose two episodes ran under different conditions
+    finished, or has no row yet: ``waiting``, bench.reporting.labels.pending; or an error row may
+    still be retried into a result); and the pairs whose two episodes ran under different conditions
     (protocol, step limit), by the two conditions."""
     a, b = resolve(rows, a), resolve(rows, b)
     if a == b:
@@ -94,17 +85,76 @@ def paired(rows: list[dict], a: str, b: str, waiting=()):
     return out, excluded, provisional, unlike
 
 
-def _interval(lo: float, hi: float, groups) -> str:
+def comparison(rows: list[dict], a: str, b: str, waiting=()) -> dict:
+    """The paired comparison's numbers, one dict per line of its table (``comparison_md`` prints
+    them, the HTML report plots them): ``kind`` "group", "pooled" (all pairs) or "mean" (a
+    benchmark's unweighted mean over its Avg.'s groups); ``rate_a``, ``rate_b``, ``diff`` and
+    its 95% bootstrap interval ``low``-``high`` as fractions; ``one_scene`` where no group has
+    two scenes to resample (no interval to give); ``p`` and the wins None on a mean line."""
+    ps, excluded, provisional, unlike = paired(rows, a, b, waiting)
+    a, b = resolve(rows, a), resolve(rows, b)
+    lines = []
+    allp = []
+    for g in sorted(ps) + ["all (pooled)"]:
+        pr = allp if g == "all (pooled)" else ps[g]
+        if g == "all (pooled)":
+            out = sum(excluded.values())
+            mark = PARTIAL if provisional else ""
+            table, column = "", g
+        else:
+            allp.extend(pr)
+            out, mark = excluded[g], PARTIAL if g in provisional else ""
+            table, column = g
+            g = g[1] if len({t for t, _ in ps}) == 1 else f"{g[0]}: {g[1]}"
+        xa, xb = [p[0] for p in pr], [p[1] for p in pr]
+        # a group's rates average its seeds, as the report's cells do; all (pooled) pools them,
+        # as the report's Pooled column does
+        seeds = None if pr is allp else [p[3] for p in pr]
+        d, lo, hi = stats.paired_bootstrap(xa, xb, clusters=[p[2] for p in pr], seeds=seeds)
+        wa = sum(1 for p in pr if p[0] > p[1])
+        wb = sum(1 for p in pr if p[1] > p[0])
+        lines.append({"kind": "pooled" if pr is allp else "group", "group": g, "table": table,
+                      "column": column, "mark": mark, "pairs": len(pr), "left_out": out,
+                      "rate_a": stats.seed_mean(xa, seeds), "rate_b": stats.seed_mean(xb, seeds),
+                      "diff": d, "low": lo, "high": hi,
+                      "one_scene": len({p[2] for p in pr}) < 2,
+                      "p": stats.mcnemar_p(wb, wa), "wins_a": wa, "wins_b": wb})
+    for table, cols in AVERAGED.items():  # one mean per benchmark, over its Avg.'s columns
+        groups = [ps[(table, c)] for c in cols if (table, c) in ps]
+        if len(groups) < 2:
+            continue
+        d, lo, hi = stats.stratified_bootstrap(groups)
+        ma, mb = (stats.mean(stats.seed_mean([p[i] for p in g], [p[3] for p in g])
+                             for g in groups) for i in (0, 1))
+        n = sum(map(len, groups))
+        out = sum(excluded[(table, c)] for c in cols if (table, c) in ps)
+        mark = PARTIAL if any((table, c) in provisional for c in cols if (table, c) in ps) else ""
+        lines.append({"kind": "mean", "group": f"{table}: mean over the {len(groups)} groups "
+                      "(unweighted, as Avg.)", "table": table, "column": "Avg.", "mark": mark,
+                      "pairs": n, "left_out": out, "rate_a": ma, "rate_b": mb, "diff": d,
+                      "low": lo, "high": hi,
+                      "one_scene": all(len({p[2] for p in g}) < 2 for g in groups),
+                      "p": None, "wins_a": None, "wins_b": None})
+    return {"a": a, "b": b, "lines": lines, "pairs": ps, "excluded": excluded,
+            "provisional": provisional, "unlike": unlike}
+
+
+def _interval_md(line: dict) -> str:
     """The bootstrap interval, or "-" where no group has two scenes to resample: every
     resample is then the estimate, and a zero-width interval would read as certainty."""
-    if all(len({p[2] for p in g}) < 2 for g in groups):
+    if line["one_scene"]:
         return "- (one scene)"
-    return f"[{100 * lo:+.2f}, {100 * hi:+.2f}]"
+    return f"[{100 * line['low']:+.2f}, {100 * line['high']:+.2f}]"
 
 
 def compare_md(rows: list[dict], a: str, b: str, waiting=()) -> str:
-    ps, excluded, provisional, unlike = paired(rows, a, b, waiting)
-    a, b = resolve(rows, a), resolve(rows, b)
+    return comparison_md(comparison(rows, a, b, waiting))
+
+
+def comparison_md(c: dict) -> str:
+    """The paired comparison's table and notes (``comparison``'s numbers)."""
+    a, b, ps, excluded, unlike = c["a"], c["b"], c["pairs"], c["excluded"], c["unlike"]
+    provisional = c["provisional"]
     lines = [f"### Paired comparison: {a} - {b} (same scenes, same seeds)"]
     unlike = {k: n for k, n in unlike.items() if all(k[0]) and all(k[1])}  # both recorded
     if unlike:  # a pair is then the same scene, not the same episode
@@ -117,39 +167,17 @@ def compare_md(rows: list[dict], a: str, b: str, waiting=()) -> str:
     lines.append(f"| group | pairs | left out | {a} (%) | {b} (%) | diff (pp) | 95% CI "
                  f"(paired bootstrap) | McNemar p | {a} wins | {b} wins |")
     lines.append("|---|---|---|---|---|---|---|---|---|---|")
-    allp = []
-    for g in sorted(ps) + ["all (pooled)"]:
-        pr = allp if g == "all (pooled)" else ps[g]
-        if g == "all (pooled)":
-            out = sum(excluded.values())
-            mark = PARTIAL if provisional else ""
+    for ln in c["lines"]:
+        if ln["kind"] == "mean":
+            lines.append(f"| {ln['group']}{ln['mark']} | {ln['pairs']} | {ln['left_out']} | "
+                         f"{100 * ln['rate_a']:.2f} | {100 * ln['rate_b']:.2f} | "
+                         f"{100 * ln['diff']:+.2f} | {_interval_md(ln)} (resampled within "
+                         "groups) | - | - | - |")
         else:
-            allp.extend(pr)
-            out, mark = excluded[g], PARTIAL if g in provisional else ""
-            g = g[1] if len({t for t, _ in ps}) == 1 else f"{g[0]}: {g[1]}"
-        xa, xb = [p[0] for p in pr], [p[1] for p in pr]
-        # a group's rates average its seeds, as the report's cells do; all (pooled) pools them,
-        # as the report's Pooled column does
-        seeds = None if pr is allp else [p[3] for p in pr]
-        d, lo, hi = stats.paired_bootstrap(xa, xb, clusters=[p[2] for p in pr], seeds=seeds)
-        wa = sum(1 for p in pr if p[0] > p[1])
-        wb = sum(1 for p in pr if p[1] > p[0])
-        lines.append(f"| {g}{mark} | {len(pr)} | {out} | {100 * stats.seed_mean(xa, seeds):.2f} | "
-                     f"{100 * stats.seed_mean(xb, seeds):.2f} | {100 * d:+.2f} | "
-                     f"{_interval(lo, hi, [pr])} | {stats.mcnemar_p(wb, wa):.3g} | {wa} | {wb} |")
-    for table, cols in AVERAGED.items():  # one mean per benchmark, over its Avg.'s columns
-        groups = [ps[(table, c)] for c in cols if (table, c) in ps]
-        if len(groups) < 2:
-            continue
-        d, lo, hi = stats.stratified_bootstrap(groups)
-        ma, mb = (stats.mean(stats.seed_mean([p[i] for p in g], [p[3] for p in g])
-                             for g in groups) for i in (0, 1))
-        n = sum(map(len, groups))
-        out = sum(excluded[(table, c)] for c in cols if (table, c) in ps)
-        mark = PARTIAL if any((table, c) in provisional for c in cols if (table, c) in ps) else ""
-        lines.append(f"| {table}: mean over the {len(groups)} groups (unweighted, as Avg.){mark} "
-                     f"| {n} | {out} | {100 * ma:.2f} | {100 * mb:.2f} | {100 * d:+.2f} | "
-                     f"{_interval(lo, hi, groups)} (resampled within groups) | - | - | - |")
+            lines.append(f"| {ln['group']}{ln['mark']} | {ln['pairs']} | {ln['left_out']} | "
+                         f"{100 * ln['rate_a']:.2f} | {100 * ln['rate_b']:.2f} | "
+                         f"{100 * ln['diff']:+.2f} | {_interval_md(ln)} | {ln['p']:.3g} | "
+                         f"{ln['wins_a']} | {ln['wins_b']} |")
     lines.append("\nA group's rates and difference are means over seeds of each seed's paired "
                  "rate, as the report's cells average seeds (the pooled rate where every seed "
                  "has the same pairs); all (pooled) pools every pair. Intervals resample scenes, "

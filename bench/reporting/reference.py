@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-from bench.reporting.report import (LIBERO_COLS, PARTIAL, PLUS_COLS, PLUS_NAMES, SUBSET, UNEVEN, _avg_md, _cell_md)
 from bench.core.vocab import SUITE_COLUMNS
+from bench.reporting.aggregate import LIBERO_COLS, PARTIAL, PLUS_COLS, PLUS_NAMES, SUBSET, UNEVEN
+from bench.reporting.markdown import avg_md, cell_md
 
 # Two seeds each; per-column values, then the paper's Avg.
 PAPER_PLUS = {
@@ -20,6 +21,21 @@ PAPER_LIBERO = {
 }
 POLICY_NAMES = {"fastwam": "Fast-WAM", "fastwam_joint": "Fast-WAM-Joint", "dreamwam": "DreamWAM",
                 "dreamwam_uncond": "DreamWAM-uncond"}
+
+#: after the tables, where a LIBERO-Plus row was prompted otherwise than the paper's runs
+CLEAN_PROMPTS_NOTE = (
+    "\u00b6 prompted with each variant's clean instruction (`--prompt-source clean`, the "
+    "default); upstream's LIBERO-Plus loop prompts with `task.language`, whose variant tag "
+    "leaks into the prompt, so these rows are not the paper's condition: rerun with "
+    "`--prompt-source official` to compare like with like.\n")
+#: under every reference table: what the rows and marks are
+REFERENCE_NOTE = (
+    "Reference rows are the paper's reported numbers, not measured "
+    f"here. * Avg. over the columns present only; {PARTIAL} from a run "
+    f"that has not finished or has error rows; {UNEVEN} seeds over "
+    f"different episodes; {SUBSET} fewer episodes per seed than the "
+    "protocol's, which the paper's rows ran in full: not comparable. "
+    "Policy names map: " + ", ".join(f"{k} = {v}" for k, v in POLICY_NAMES.items()) + ".\n")
 
 
 def _prompts(rows) -> dict[str, set]:
@@ -43,16 +59,17 @@ def _rows(title, cols, names, measured, paper, digits, prompts=None):
         src = "measured"
         if prompts and prompts.get(pol, set()) - {"official"}:
             src = "measured, clean prompts \u00b6"  # not the paper's condition: see the note
-        out.append("| " + " | ".join([pol, src] + [_cell_md(measured, pol, c) for c in cols]
-                                     + [_avg_md(measured, pol)]) + " |")
+        out.append("| " + " | ".join([pol, src] + [cell_md(measured, pol, c) for c in cols]
+                                     + [avg_md(measured, pol)]) + " |")
         if measured.substitutes[pol]:
             out.append("| " + " | ".join(
                 [pol, "substitute share"] + [f"{100 * measured.substitutes[pol][c] / n:.0f}%"
                                              if (n := measured.episodes(pol, c)) else "-"
                                              for c in cols] + [""]) + " |")
     for name, (vals, avg) in paper.items():
-        out.append("| " + " | ".join([f"*{name}*", "*paper (reference)*"] +
-                                     [f"*{v:.{digits}f}*" for v in vals] + [f"*{avg:.{digits}f}*"]) + " |")
+        out.append("| " + " | ".join([f"*{name}*", "*paper (reference)*"]
+                                     + [f"*{v:.{digits}f}*" for v in vals]
+                                     + [f"*{avg:.{digits}f}*"]) + " |")
     return "\n".join(out) + "\n"
 
 
@@ -63,14 +80,5 @@ def reference_md(tables, rows=()) -> str:
                    prompts),
              _rows("LIBERO", LIBERO_COLS, SUITE_COLUMNS, by.get("LIBERO"), PAPER_LIBERO, 2)]
     clean = any(v - {"official"} for v in prompts.values())
-    return "\n".join(parts) + ((
-        "\u00b6 prompted with each variant's clean instruction (`--prompt-source clean`, the "
-        "default); upstream's LIBERO-Plus loop prompts with `task.language`, whose variant tag "
-        "leaks into the prompt, so these rows are not the paper's condition: rerun with "
-        "`--prompt-source official` to compare like with like.\n") if clean else "") + ("Reference rows are the paper's reported numbers, not measured "
-                               f"here. * Avg. over the columns present only; {PARTIAL} from a run "
-                               f"that has not finished or has error rows; {UNEVEN} seeds over "
-                               f"different episodes; {SUBSET} fewer episodes per seed than the "
-                               "protocol's, which the paper's rows ran in full: not comparable. "
-                               "Policy names map: " + ", ".join(
-                                   f"{k} = {v}" for k, v in POLICY_NAMES.items()) + ".\n")
+    return "\n".join(parts) + (CLEAN_PROMPTS_NOTE if clean else "") + REFERENCE_NOTE
+
