@@ -13,7 +13,15 @@ Non-obvious behaviours:
   that is not up yet (refused, HTTP 5xx) is waited for up to ``connect_wait`` s (480, inside
   the 600 s a worker has to start), as openpi's own client waits for a server that loads its
   model before it listens.
-- The API key is best given through ``$BENCH_API_KEY``: a policy arg lands in the run's manifest.
+- The API key comes from ``$BENCH_API_KEY`` or a file (policy arg ``api_key_file=PATH``), never
+  from a literal ``api_key=`` (refused: policy args land in the run's manifest). Neither the key
+  nor the file's path or fingerprint is in ``metadata()``.
+- Frames from the server are decoded within ``codec.SERVER_FRAME``'s element limits.
+- One request, one reply: openpi's protocol has no request ids, so a frame the client did not
+  ask for would put every later reply one request off. A frame found waiting before a request
+  is sent, or a second frame found right after a reply, fails the episode (EpisodeError, retried
+  after a reconnect: one of its replies may have been the wrong one); at ``reset`` a waiting
+  frame, or a connection the server closed (``--idle-timeout``), just means a reconnect.
 """
 
 from __future__ import annotations
@@ -53,6 +61,41 @@ def resize_with_pad(img: np.ndarray, size: int) -> np.ndarray:
     out = Image.new(small.mode, (size, size), 0)
     out.paste(small, ((size - rw) // 2, (size - rh) // 2))
     return np.asarray(out)
+
+
+def check_key(key: str, where: str) -> str:
+    """An API key that an ``Authorization`` header can carry, or a one-line BenchError."""
+    if not key or any(not 0x21 <= ord(c) <= 0x7E for c in key):
+        raise BenchError(f"the API key from {where} must be one word of printable ASCII (no "
+                         "spaces or control characters)")
+    return key
+
+
+def read_key_file(path: str, where: str = "api_key_file") -> str:
+    """The key in ``path`` (surrounding whitespace, e.g. a final newline, dropped)."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            key = f.read(4096).strip()
+    except (OSError, UnicodeDecodeError) as e:
+        why = e.strerror if isinstance(e, OSError) and e.strerror else type(e).__name__
+        raise BenchError(f"cannot read the API key from {where} {path!r} ({why}); give a "
+                         "readable file holding the key (chmod 600)") from None
+    return check_key(key, f"{where} {path!r}")
+
+
+def _why(e: Exception | None) -> str:
+    """An exception for a note, with an HTTP refusal's own reason (a 503's body says why)."""
+    from websockets.exceptions import InvalidStatus
+
+    if isinstance(e, InvalidStatus):
+        body = (e.response.body or b"").decode("utf-8", "replace").strip().splitlines()
+        if body:
+            return f"{e}: {body[0][:200]}"
+    return str(e)
+
+
+LITERAL_KEY = ("api_key=... would be written to the run's manifest (its command and config); "
+               "put the key in $BENCH_API_KEY or in a file given as api_key_file=PATH")
 
 
 def ws_connect(url: str, **kw):
@@ -105,7 +148,8 @@ def _shutdown(conn) -> None:
 
 
 class RemotePolicy(Policy):
-    """A policy behind an openpi websocket server: --url ws://HOST:PORT [api_key via env]."""
+    """A policy behind an openpi websocket server: --url ws://HOST:PORT [key: $BENCH_API_KEY or
+    api_key_file=PATH]."""
 
     name = "remote"
 
@@ -116,7 +160,14 @@ class RemotePolicy(Policy):
         return frozenset(k for k, p in inspect.signature(cls).parameters.items()
                          if p.kind is p.POSITIONAL_OR_KEYWORD)
 
-    def __init__(self, url: str = "", api_key: str | None = None,
+    @classmethod
+    def check_config(cls, config: dict) -> None:
+        if config.get("api_key") not in (None, ""):
+            raise ValueError(LITERAL_KEY)
+        if config.get("api_key_file"):  # a missing file fails here, not in every worker
+            read_key_file(str(config["api_key_file"]))
+
+    def __init__(self, url: str = "", api_key: str | None = None, api_key_file: str = "",
                  image_key: str = DEFAULT_KEYS["image_key"],
                  wrist_key: str = DEFAULT_KEYS["wrist_key"],
                  state_key: str = DEFAULT_KEYS["state_key"],
@@ -129,6 +180,7 @@ class RemotePolicy(Policy):
                          max_frame_bytes=int(max_frame_bytes), **config)
         if config:
             raise ValueError(f"unknown policy arg(s) {', '.join(sorted(config))}")
+        self.check_config({"api_key": api_key})
         if not url.startswith(("ws://", "wss://")):
             raise BenchError(f"remote needs a ws://HOST:PORT url (bench run --url, or --policy-arg "
                              f"url=...), got {url!r}")
@@ -150,7 +202,11 @@ class RemotePolicy(Policy):
         #: run stops, instead of each later episode waiting out its timeouts
         self._silent, self._silent_s = 0, 0.0
         self.url, self.keys = url, (image_key, wrist_key, state_key, prompt_key)
-        self.api_key = api_key or os.environ.get("BENCH_API_KEY") or None
+        if api_key_file:
+            self.api_key = read_key_file(str(api_key_file))
+        else:
+            env = os.environ.get("BENCH_API_KEY") or None
+            self.api_key = check_key(env, "$BENCH_API_KEY") if env else None
         self.send_size, self.timeout = int(send_size), float(timeout)
         self.retries, self.backoff, self.max_frame = int(retries), float(backoff), max_frame_bytes
         self._conn = None
@@ -170,7 +226,7 @@ class RemotePolicy(Policy):
             first = conn.recv(timeout=self.timeout)
             if isinstance(first, str):
                 raise BenchError(f"server {self.url} refused: {first.strip()[-300:]}")
-            md = codec.decode(first)
+            md = codec.decode(first, codec.SERVER_FRAME)
             if not isinstance(md, dict):
                 raise BenchError(f"server {self.url} sent metadata of type {type(md).__name__}, "
                                  "expected a map")
@@ -199,7 +255,8 @@ class RemotePolicy(Policy):
                         break
                     if not self._waiting_said:
                         self._waiting_said = True
-                        print(f"note: the policy server at {self.url} is not up yet ({last}); "
+                        print(f"note: the policy server at {self.url} is not up yet "
+                              f"({_why(last)}); "
                               f"waiting for it up to {self.connect_wait:g} s "
                               "(policy arg connect_wait)", file=sys.stderr, flush=True)
                     waited = True
@@ -244,7 +301,7 @@ class RemotePolicy(Policy):
                 down = down or _not_up(e)
         raise EpisodeError("policy", f"cannot connect to {self.url} after {attempt} tries in "
                                      f"{time.monotonic() - start:.0f} s ({type(last).__name__}: "
-                                     f"{last}); is the server running?")
+                                     f"{_why(last)}); is the server running, and not full?")
 
     def _no_reply(self, waited_s: float) -> None:
         """One more exchange in a row without a reply; at SILENT_LIMIT the run stops: every
@@ -266,7 +323,30 @@ class RemotePolicy(Policy):
         self._conn = None
 
     # --- policy -------------------------------------------------------------------------------
+    @staticmethod
+    def _frame_waiting(conn) -> bool:
+        """A frame is already there, before this client asked for one (it takes it)."""
+        from websockets.exceptions import ConnectionClosed
+
+        try:
+            conn.recv(timeout=0)
+        except (TimeoutError, ConnectionClosed):  # nothing; or closed: the send finds out
+            return False
+        return True
+
+    def _out_of_step(self, where: str) -> EpisodeError:
+        self._drop()
+        return EpisodeError("policy", f"server {self.url} sent a frame this client did not ask "
+                                      f"for ({where}): its replies would be one request off; "
+                                      "the episode will be retried after reconnecting")
+
     def reset(self, episode: EpisodeInfo) -> None:
+        from websockets.protocol import State
+
+        conn = self._conn
+        if conn is not None and (conn.protocol.state is not State.OPEN
+                                 or self._frame_waiting(conn)):
+            self._drop()  # closed by the server (idle), or out of step: a fresh connection
         if self._conn is None:
             self._connect()
 
@@ -286,6 +366,8 @@ class RemotePolicy(Policy):
         if self._conn is None:
             self._connect()
         frame = codec.encode(self.observation(obs))
+        if self._frame_waiting(self._conn):
+            raise self._out_of_step("one was waiting before this request was sent")
         # websockets' send has no timeout: a server that stops reading would block it until the
         # episode watchdog; past ``timeout`` the socket is shut down, which ends the send
         conn = self._conn
@@ -303,6 +385,8 @@ class RemotePolicy(Policy):
                 timer.cancel()
             reply = conn.recv(timeout=limit)
             self._fresh = False
+            if self._frame_waiting(conn):
+                raise self._out_of_step("a second frame came with this request's reply")
         except TimeoutError:
             self._drop()
             self._fresh = False
@@ -332,7 +416,7 @@ class RemotePolicy(Policy):
 
     def actions(self, reply: bytes) -> np.ndarray:
         try:
-            msg = codec.decode(reply)
+            msg = codec.decode(reply, codec.SERVER_FRAME)
         except codec.DecodeError as e:
             raise EpisodeError("policy", f"server {self.url} sent garbage: {e}") from None
         if not isinstance(msg, dict) or "actions" not in msg:
@@ -352,7 +436,9 @@ class RemotePolicy(Policy):
 
     def metadata(self) -> dict:
         md = super().metadata()
-        md["config"] = {k: v for k, v in md["config"].items() if k != "api_key"}
+        # no key, nor its file's path (policy_identity would fingerprint the key file)
+        md["config"] = {k: v for k, v in md["config"].items()
+                        if k not in ("api_key", "api_key_file")}
         md["server"] = self.server_metadata
         return md
 

@@ -192,14 +192,187 @@ def test_lost_connection_fails_the_episode_then_reset_reconnects():
         srv2.stop()
 
 
-def test_api_key_rejected_is_a_one_line_error(tmp_path):
+def test_api_key_rejected_is_a_one_line_error(tmp_path, monkeypatch):
     s = ServeProcess("--policy", "random", "--api-key", "k1", log=tmp_path / "serve.log")
     try:
+        monkeypatch.setenv("BENCH_API_KEY", "k2")
         with pytest.raises(BenchError, match="HTTP 401"):
-            remote(s.url, api_key="k2")
-        pol = remote(s.url, api_key="k1")
+            remote(s.url)
+        monkeypatch.setenv("BENCH_API_KEY", "k1")
+        pol = remote(s.url)
         assert pol.act(env_obs()).shape == (5, 7)
         assert "api_key" not in pol.metadata()["config"]
+    finally:
+        s.stop()
+
+
+# --- issue 28: what a server's frames may cost, replies out of step, the key -------------------
+def _empty_maps(n: int) -> bytes:
+    return b"\xdd" + n.to_bytes(4, "big") + b"\x80" * n  # an array of n empty maps
+
+
+@pytest.mark.parametrize("where", ["metadata", "reply"])
+def test_a_server_frame_of_millions_of_objects_is_refused_at_once(where):
+    """A 4 MiB metadata frame of 4M empty maps once cost a client 382 MiB and seconds: past
+    codec.SERVER_FRAME's limits it is refused at its header, as a clear error."""
+    import time
+
+    import msgpack
+
+    frame = b"\x82" + msgpack.packb("name") + msgpack.packb("fake") + msgpack.packb("pad") + \
+        _empty_maps(4 << 20)  # {"name": "fake", "pad": [{}, {}, ...]}
+
+    def handler(conn):
+        if where == "metadata":
+            conn.send(frame)
+            return
+        conn.send(codec.encode({"name": "fake"}))
+        conn.recv()
+        conn.send(frame)
+
+    srv = FakeServer(handler)
+    try:
+        t = time.monotonic()
+        with pytest.raises((BenchError, EpisodeError)) as e:
+            remote(srv.url).act(env_obs())
+        assert "exceeds max_array_len(65536)" in str(e.value) and time.monotonic() - t < 5
+        assert ("malformed metadata" if where == "metadata" else "garbage") in str(e.value)
+    finally:
+        srv.stop()
+
+
+def test_a_frame_the_client_did_not_ask_for_is_never_taken_for_a_reply():
+    """The server answers each request with its number; after the first reply it sends one
+    frame nobody asked for (number 99). The next exchange would have returned 99 (every later
+    reply one request off): the episode fails instead, and after the reset's reconnect the
+    numbers match again."""
+    import threading
+    import time
+
+    count = {"conns": 0}
+
+    def handler(conn):
+        count["conns"] += 1
+        conn.send(codec.encode({"name": "fake"}))
+        for n, msg in enumerate(conn, start=1):
+            conn.send(codec.encode({"actions": np.full((5, 7), float(n))}))
+            if count["conns"] == 1 and n == 1:
+                threading.Timer(0.2, conn.send, [codec.encode(
+                    {"actions": np.full((5, 7), 99.0)})]).start()
+
+    srv = FakeServer(handler)
+    try:
+        pol = remote(srv.url)
+        assert pol.act(env_obs())[0, 0] == 1
+        time.sleep(0.6)
+        with pytest.raises(EpisodeError, match="did not ask for .*one was waiting before"):
+            pol.act(env_obs())
+        pol.reset(EP)
+        assert [pol.act(env_obs())[0, 0] for _ in range(3)] == [1, 2, 3]
+        assert count["conns"] == 2
+    finally:
+        srv.stop()
+
+
+def test_two_frames_for_one_request_are_refused():
+    """Every request answered twice, back to back: no exchange returns a frame that is not its
+    own reply (the second one is found right after the reply, or before the next request)."""
+    seen = []
+
+    def frame(payload: bytes) -> bytes:  # a server's binary frame, written by hand
+        n = len(payload)
+        return (bytes([0x82, n]) if n < 126 else bytes([0x82, 126]) + n.to_bytes(2, "big")) + \
+            payload
+
+    def handler(conn):
+        conn.send(codec.encode({"name": "fake"}))
+        for msg in conn:
+            n = float(codec.decode(msg)["prompt"])
+            # both in one write, as a server that answers twice puts them on the wire
+            conn.socket.sendall(frame(codec.encode({"actions": np.full((5, 7), n)}))
+                                + frame(codec.encode({"actions": np.full((5, 7), -1.0)})))
+
+    srv = FakeServer(handler)
+    try:
+        pol = remote(srv.url)
+        for i in range(6):
+            try:
+                seen.append(pol.act({**env_obs(), "instruction": str(i)})[0, 0] == i)
+            except EpisodeError as e:
+                assert "did not ask for" in str(e)
+                seen.append("refused")
+                pol.reset(EP)
+        assert "refused" in seen and False not in seen, seen
+    finally:
+        srv.stop()
+
+
+def test_reset_reconnects_when_the_server_closed_an_idle_connection(tmp_path):
+    import time
+
+    srv = ServeProcess("--policy", "noop", "--idle-timeout", "0.5", log=tmp_path / "s.log")
+    try:
+        pol = remote(srv.url)
+        assert pol.act(env_obs()).shape == (5, 7)
+        time.sleep(1.5)  # the server closed it meanwhile
+        pol.reset(EP)
+        assert pol.act(env_obs()).shape == (5, 7)
+    finally:
+        srv.stop()
+
+
+def test_a_literal_api_key_is_refused_with_where_to_put_it():
+    from bench.core.parsing import policy_config
+    from policies.remote import RemotePolicy
+
+    for make in (lambda: remote(f"ws://127.0.0.1:{free_port()}", api_key="s3cret"),
+                 lambda: policy_config(RemotePolicy, "remote", ["api_key=s3cret"],
+                                       {"url": f"ws://127.0.0.1:{free_port()}"})):
+        with pytest.raises(BenchError) as e:
+            make()
+        msg = str(e.value)
+        assert "$BENCH_API_KEY" in msg and "api_key_file=PATH" in msg and "manifest" in msg
+        assert "s3cret" not in msg
+
+
+def test_bench_run_refuses_a_literal_key_before_anything_is_written(tmp_path):
+    import subprocess
+
+    proc = subprocess.run(
+        [sys.executable, "-c", "import sys; from bench.cli import main; sys.exit(main())", "run",
+         "--policy", "remote", "--url", f"ws://127.0.0.1:{free_port()}", "--suite",
+         "libero_spatial", "--tasks", "0", "--episodes-per-task", "1", "--out",
+         str(tmp_path / "run"), "--policy-arg", "api_key=s3cret"],
+        cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr[-2000:]
+    assert len(proc.stderr.strip().splitlines()) == 1 and "$BENCH_API_KEY" in proc.stderr
+    assert not (tmp_path / "run").exists()
+
+
+def test_the_key_comes_from_a_file_and_nothing_of_it_is_recorded(tmp_path, monkeypatch):
+    import json
+
+    from bench.core.provenance import policy_identity
+
+    monkeypatch.delenv("BENCH_API_KEY", raising=False)
+    keyfile = tmp_path / "key"
+    keyfile.write_text("file-key-123\n")
+    keyfile.chmod(0o600)
+    s = ServeProcess("--policy", "random", "--api-key-file", str(keyfile),
+                     log=tmp_path / "serve.log")
+    try:
+        with pytest.raises(BenchError, match="HTTP 401"):
+            remote(s.url)  # no key at all
+        pol = remote(s.url, api_key_file=str(keyfile))
+        assert pol.act(env_obs()).shape == (5, 7)
+        recorded = json.dumps(policy_identity(pol))
+        assert "file-key" not in recorded and str(keyfile) not in recorded
+        assert "files" not in policy_identity(pol)  # no fingerprint of the key file either
+        with pytest.raises(BenchError, match="cannot read the API key from api_key_file"):
+            remote(s.url, api_key_file=str(tmp_path / "missing"))
+        (tmp_path / "bad").write_text("two words\n")
+        with pytest.raises(BenchError, match="one word of printable ASCII"):
+            remote(s.url, api_key_file=str(tmp_path / "bad"))
     finally:
         s.stop()
 

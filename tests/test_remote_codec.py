@@ -135,3 +135,34 @@ def test_fuzz_structured_frames_never_crash(value):
         codec.decode(frame)
     except codec.DecodeError:
         pass
+
+
+# --- what one frame may build (issue 28) --------------------------------------------------------
+@pytest.mark.parametrize("frame, match", [
+    (b"\xdd" + (16 << 20).to_bytes(4, "big") + b"\x80" * (16 << 20),
+     r"exceeds max_array_len\(1024\)"),                        # 16M empty maps, one header
+    (msgpack.packb([[0] * 1000] * 5), "more than 4,096 elements"),  # small containers add up
+    (msgpack.packb([{"a": [{}] * 900}] * 5), "more than 4,096 elements"),
+    (msgpack.packb({str(i): 0 for i in range(257)}), r"exceeds max_map_len\(256\)"),
+    (msgpack.packb("x" * (64 << 10 | 1)), r"exceeds max_str_len\(65536\)"),
+    (msgpack.packb(msgpack.ExtType(1, b"x")), r"exceeds max_ext_len\(0\)"),
+    (msgpack.packb(msgpack.Timestamp(1)), r"exceeds max_ext_len\(0\)"),
+])
+def test_limits_bound_what_one_frame_builds(frame, match):
+    import time
+
+    t = time.perf_counter()
+    with pytest.raises(codec.DecodeError, match=match):
+        codec.decode(frame)
+    assert time.perf_counter() - t < 0.5
+
+
+def test_a_servers_frames_get_roomier_limits_and_observations_fit_both():
+    assert codec.decode(msgpack.packb({"stats": [[0.5] * 3000] * 4}),
+                        codec.SERVER_FRAME)["stats"][3][2999] == 0.5
+    with pytest.raises(codec.DecodeError):
+        codec.decode(msgpack.packb({"stats": [[0.5] * 3000] * 4}))
+    for limits in (codec.OBSERVATION, codec.SERVER_FRAME):
+        _same(SAMPLES[0], codec.decode(codec.encode(SAMPLES[0]), limits))
+        big = {"observation/image": np.zeros((1024, 1024, 3), np.uint8), "prompt": "p" * 4000}
+        _same(big, codec.decode(codec.encode(big), limits))  # bytes are not elements
