@@ -27,8 +27,8 @@ def main() -> None:
     ap.add_argument("--image-size", type=int, default=128)
     a = ap.parse_args()
 
-    from bench.core.config import RunConfig
-    from bench.suites.libero import plan
+    from bench.suites.config import RunConfig
+    from bench.suites import plan
     from bench.sim.render import gl_info, setup_gl
     from bench.execution.worker import Worker
 

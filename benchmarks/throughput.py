@@ -75,8 +75,8 @@ VisionScripted = _vision_scripted()
 
 
 def specs_for(scn: dict):
-    from bench.core.config import RunConfig
-    from bench.suites.libero import plan
+    from bench.suites.config import RunConfig
+    from bench.suites import plan
 
     cfg = RunConfig(**scn["config"])
     return cfg, plan(cfg)

@@ -50,12 +50,14 @@ def test_run_writes_rows_and_manifest_then_resumes_and_reports(tmp_path):
     # a resume on another GL implementation is refused, one line, every file as it was
     m["fingerprint"]["gl"] = "NVIDIA Corporation | NVIDIA H100 80GB HBM3/PCIe/SSE2 | 4.6.0"
     (out / "manifest.json").write_text(json.dumps(m))
-    before = {f.name: f.read_bytes() for f in out.iterdir() if not f.name.startswith(".")}
+    files = lambda: {str(f.relative_to(out)): f.read_bytes() for f in out.rglob("*")  # noqa: E731
+                     if f.is_file() and not f.name.startswith(".")}  # traces/ too
+    before = files()
     p = run_bench(*args)
     err = [ln for ln in p.stderr.splitlines() if ln.startswith("error:")]
     assert p.returncode == 2 and len(err) == 1 and "another environment" in err[0], p.stderr
     assert "gl" in err[0] and "NVIDIA" in err[0] and "Traceback" not in p.stderr
-    assert {f.name: f.read_bytes() for f in out.iterdir() if not f.name.startswith(".")} == before
+    assert files() == before
     # a run dir written before the key existed gets it from the worker that resumes it
     del m["fingerprint"]["gl"]
     (out / "manifest.json").write_text(json.dumps(m))

@@ -144,6 +144,39 @@ def test_a_nan_chunk_ends_the_episode_as_a_failure():
     assert out["ended"] == ("invalid_action", "action chunk contains NaN or inf")
 
 
+def test_every_outcome_says_how_it_ended(tmp_path):
+    """end_reason for each way an episode ends; an env without a BDDL goal (this double) has
+    empty goal columns; the log records every step, query and chunk, short or refused."""
+    from bench.sim.traces import EpisodeLog
+
+    class NaNAfterTwo(CountingPolicy):
+        def act(self, obs):
+            chunk = super().act(obs)
+            return np.full_like(chunk, np.nan) if self.calls > 2 else chunk
+
+    cases = [(FakeEnv(success_at=3 + 7), CountingPolicy(), {}, "success"),
+             (FakeEnv(), CountingPolicy(), {}, "max_steps"),
+             (FakeEnv(), NaNAfterTwo(chunk=2), {}, "invalid_action"),
+             (FakeEnv(), CountingPolicy(chunk=2), {"strict_chunks": True}, "invalid_action"),
+             (UnstableEnv(at=3 + 4), CountingPolicy(), {}, "sim_unstable")]
+    for env, pol, kw, reason in cases:
+        out = run_episode(env, pol, spec(), None, **kw)
+        assert out["end_reason"] == reason, (reason, out)
+        assert (out["goal_final"], out["goal_best"], out["goal_held"]) == ("", "", "")
+    s = spec(max_steps=6)
+    log = EpisodeLog(s, tmp_path / "traces")
+    out = run_episode(FakeEnv(), NaNAfterTwo(chunk=2), s, None, log=log)
+    assert out["end_reason"] == "invalid_action" and out["steps"] == 4
+    a = log.arrays(out)
+    assert a["action"].shape == (3 + 4, 7) and a["goal"].shape == (3 + 4 + 1, 0)
+    assert list(a["query_step"]) == [3, 5, 7] and list(a["chunk_offsets"]) == [0, 2, 4, 4]
+    assert np.isfinite(a["latency_s"]).all() and (a["latency_s"] >= 0).all()
+    assert [x[0] for x in a["action"][3:]] == [100, 101, 200, 201]
+    assert np.isnan(a["eef_pos"]).all()  # this double reports no proprio
+    assert log.close(out) == {}
+    assert (tmp_path / "traces" / f"{s.episode_key}.npz").is_file()
+
+
 def test_policy_exception_is_tagged():
     class Boom(CountingPolicy):
         def act(self, obs):
@@ -223,13 +256,13 @@ def test_sweeps_remove_only_unfinished_recordings_nobody_is_writing(tmp_path):
     node.mkdir()
     # another process's actor folder, alive (it holds its lock) until told to exit
     live = subprocess.Popen(
-        [sys.executable, "-c", "import sys, pathlib; from bench.video import NodeFolder; "
+        [sys.executable, "-c", "import sys, pathlib; from bench.sim.video import NodeFolder; "
          f"f = NodeFolder({str(node)!r}, 0); pathlib.Path(f.path, '.partial').mkdir(parents=True); "
          "print(f.path, flush=True); sys.stdin.read()"],
         stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, cwd=Path(__file__).parents[1])
     live_path = live.stdout.readline().strip()
     dead = subprocess.run(
-        [sys.executable, "-c", "import pathlib; from bench.video import NodeFolder; "
+        [sys.executable, "-c", "import pathlib; from bench.sim.video import NodeFolder; "
          f"f = NodeFolder({str(node)!r}, 1); pathlib.Path(f.path, '.partial', 'a.mp4').parent.mkdir(parents=True); "
          "pathlib.Path(f.path, '.partial', 'a.mp4').write_bytes(b'x'); print(f.path)"],
         capture_output=True, text=True, check=True, cwd=Path(__file__).parents[1]).stdout.strip()
@@ -271,8 +304,8 @@ def test_a_batch_of_more_episodes_than_the_scene_cache_keeps_every_env_alive():
     episode ends, whoever calls it (the scene LRU holds one scene per slot)."""
     import dataclasses
 
-    from bench.core.config import RunConfig
-    from bench.suites.libero import plan
+    from bench.suites.config import RunConfig
+    from bench.suites import plan
     from bench.execution.worker import MAX_SCENES, Worker
 
     specs = plan(RunConfig(policy="random", suite="libero_goal", tasks=(2,),

@@ -19,8 +19,8 @@ FAST = ["--image-size", "64", "--max-steps", "5", "--wait-steps", "2", "--quiet"
 
 
 def spec_of(perturb=(), seed=42):
-    from bench.core.config import RunConfig
-    from bench.suites.libero import plan
+    from bench.suites.config import RunConfig
+    from bench.suites import plan
 
     return plan(RunConfig(policy="noop", suite="libero_spatial", tasks=(0,), episodes_per_task=1,
                           seeds=(seed,), perturb=perturb, max_steps=2, wait_steps=0,

@@ -18,6 +18,16 @@ Non-obvious behaviours:
   ``ended=("sim_unstable", why)``; instability in the reset or the wait steps, before the
   policy acted, stays an infra error. A chunk of the wrong shape is a configuration error (the
   wrong policy for this env) and stays an error, loudly.
+- Every outcome says how the episode ended (``end_reason``: ``success``, ``max_steps``,
+  ``invalid_action``, ``sim_unstable``) and how much of the BDDL goal held: each predicate is
+  evaluated on its own after the reset and after every step (``bench.sim.traces.GoalProbe``);
+  ``goal_final`` is the fraction holding at the end, ``goal_best`` the most that held in any
+  state the policy saw (from the first query's on, so not in the wait steps), ``goal_held``
+  the predicates holding at the end.
+- ``log`` (a ``bench.sim.traces.EpisodeLog``) is fed every step, query and goal truth; the
+  caller that times the policy tells it each call's latency (``log.latency``) before sending
+  the chunk. With a recording, the images of every query are rendered for it even where the
+  policy reads none (the same pixels: a frame is a function of the step, not of who reads it).
 """
 
 from __future__ import annotations
@@ -30,6 +40,7 @@ import numpy as np
 
 from bench.core.errors import EpisodeError
 from bench.core.vocab import NOOP_ACTION
+from bench.sim.traces import GoalProbe, goal_columns
 from policies.base import EpisodeInfo
 
 
@@ -62,7 +73,7 @@ def check_chunk(chunk) -> np.ndarray:
 
 
 def episode_steps(env, policy, spec, init_state, perturbations=(), recorder=None,
-                  strict_chunks: bool = False):
+                  strict_chunks: bool = False, log=None):
     """Yields an observation whenever an action chunk is needed and expects it via ``send``.
 
     Returns (StopIteration.value) the outcome dict. ``policy`` is only used for ``reset`` and
@@ -83,34 +94,75 @@ def episode_steps(env, policy, spec, init_state, perturbations=(), recorder=None
     instruction = info["instruction"]
     _phase("policy", policy.reset, EpisodeInfo(spec.episode_key, spec.task_suite, spec.task_id,
                                                instruction, spec.seed, spec.init_state))
+    probe = _phase("reset", GoalProbe.of, env)  # None for an env without a BDDL goal
+    names = probe.names if probe else []
+    goal = {"now": _phase("reset", probe) if probe else None, "best": None}
+
+    def seen() -> None:  # a state the policy saw (or the last): counts for goal_best
+        if goal["now"] is not None and len(names):
+            frac = float(np.mean(goal["now"]))
+            goal["best"] = frac if goal["best"] is None else max(goal["best"], frac)
+
+    if log:
+        log.start(obs, names, goal["now"])
     noop = np.asarray(NOOP_ACTION)
-    # a step is asked for images only if someone reads them after it (the recorder, or the
-    # policy at the query that follows), so the steps in between render nothing
-    query_images = bool(policy.needs_images) and spec.max_steps > 0
+    # a step is asked for images only if someone reads them after it (the recorder, the
+    # recording, or the policy at the query that follows), so the steps in between render
+    # nothing
+    record_queries = bool(log) and log.wants_images
+    query_images = (bool(policy.needs_images) or record_queries) and spec.max_steps > 0
     if recorder and spec.wait_steps == 0:  # the first frame the policy sees is the reset's
         recorder.add(_phase("render", env.images))
+    t = 0  # env steps since the reset, the wait steps included
+
+    def step(action, render: bool):
+        nonlocal t
+        try:
+            out = _phase("step", env.step, action, render)
+        except EpisodeError as e:
+            if e.phase == "sim_unstable" and log:  # the step ran; its state is garbage: the
+                log.step(action, {}, False, goal["now"])  # goal stays the last stable one's
+            raise
+        t += 1
+        goal["now"] = _phase("step", probe) if probe else None
+        if log:
+            log.step(action, out[0], out[2], goal["now"])
+        return out
+
     for i in range(spec.wait_steps):
-        obs, *_ = _phase("step", env.step, noop,
-                         bool(recorder) or (query_images and i == spec.wait_steps - 1))
+        obs, *_ = step(noop, bool(recorder) or (query_images and i == spec.wait_steps - 1))
         if recorder:
             recorder.add(_phase("render", env.images))  # never raises: a side output
     plan: collections.deque = collections.deque()
     steps, success = 0, False
     short = None  # the fewest rows of a chunk shorter than replan_steps: replanned sooner
 
+    def outcome(reason: str) -> dict:
+        seen()
+        return {"success": int(reason == "success"), "steps": steps,
+                "instruction": instruction, "wall_s": round(time.perf_counter() - t0, 3),
+                "short_chunk": short, "end_reason": reason,
+                **goal_columns(names, goal["now"], goal["best"])}
+
     def ended(kind: str, why: str) -> dict:  # the policy's own failure: counted, and said why
-        return {"success": 0, "steps": steps, "instruction": instruction,
-                "wall_s": round(time.perf_counter() - t0, 3), "ended": (kind, why),
-                "short_chunk": short}
+        return {**outcome(kind), "ended": (kind, why)}
     while steps < spec.max_steps:
         if not plan:
-            if policy.needs_images:
-                obs.update({f"{k}_image": v for k, v in _phase("render", env.images).items()})
+            seen()
+            images = None
+            if policy.needs_images or record_queries:
+                images = _phase("render", env.images)
+                if policy.needs_images:
+                    obs.update({f"{k}_image": v for k, v in images.items()})
             obs["episode_key"] = spec.episode_key
             try:
                 chunk = check_chunk((yield obs))
             except InvalidAction as e:
+                if log:
+                    log.query(t, None, images if record_queries else None)
                 return ended("invalid_action", e.message)
+            if log:
+                log.query(t, chunk, images if record_queries else None)
             if len(chunk) < spec.replan_steps:
                 if strict_chunks:
                     return ended("invalid_action", f"the chunk has {len(chunk)} actions, fewer "
@@ -120,8 +172,8 @@ def episode_steps(env, policy, spec, init_state, perturbations=(), recorder=None
             plan.extend(chunk[: spec.replan_steps])
         action = plan.popleft()
         try:
-            obs, _, done, _, _ = _phase("step", env.step, action, bool(recorder) or
-                                        (query_images and not plan and steps + 1 < spec.max_steps))
+            obs, _, done, _, _ = step(action, bool(recorder) or
+                                      (query_images and not plan and steps + 1 < spec.max_steps))
         except EpisodeError as e:
             if e.phase != "sim_unstable":
                 raise
@@ -133,20 +185,23 @@ def episode_steps(env, policy, spec, init_state, perturbations=(), recorder=None
         if done:
             success = True
             break
-    return {"success": int(success), "steps": steps, "instruction": instruction,
-            "wall_s": round(time.perf_counter() - t0, 3), "short_chunk": short}
+    return outcome("success" if success else "max_steps")
 
 
 def run_episode(env, policy, spec, init_state, perturbations=(), recorder=None,
-                strict_chunks: bool = False) -> dict:
-    gen = episode_steps(env, policy, spec, init_state, perturbations, recorder, strict_chunks)
+                strict_chunks: bool = False, log=None) -> dict:
+    gen = episode_steps(env, policy, spec, init_state, perturbations, recorder, strict_chunks,
+                        log)
     policy_s = 0.0
     try:
         obs = next(gen)
         while True:
             tp = time.perf_counter()
             chunk = _phase("policy", policy.act, obs)
-            policy_s += time.perf_counter() - tp
+            dt = time.perf_counter() - tp
+            policy_s += dt
+            if log:
+                log.latency(dt)
             obs = gen.send(chunk)
     except StopIteration as stop:
         return {**stop.value, "policy_s": round(policy_s, 3)}

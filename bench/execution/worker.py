@@ -7,6 +7,7 @@ time and answers each with exactly one row, ok or error; an exception never esca
 from __future__ import annotations
 
 import collections
+import dataclasses
 import datetime
 import os
 import signal
@@ -54,10 +55,29 @@ def base_row(spec: EpisodeSpec) -> dict:
     }
 
 
+@dataclasses.dataclass
+class EpisodeState:
+    """One episode of a worker's batch, from its start to its row: what the lockstep loop needs
+    to step it (its generator and the observation it waits on a chunk for) and what its row is
+    built from (the row so far, its start time, the policy time it waited)."""
+
+    spec: EpisodeSpec
+    row: dict
+    slot: int = 0  # its env's place in the batch (K envs of one scene live at once)
+    t0: float = dataclasses.field(default_factory=time.perf_counter)
+    gen: object = None  # episode_steps(...), a generator answered with action chunks
+    obs: object = None  # set while the episode needs a chunk; None once it has ended
+    recorder: object = None  # its video Recorder, with --video
+    log: object = None  # its EpisodeLog (bench.sim.traces): its trace and rerun recording
+    scene: str | None = None  # the scene file built for it (a perturbation may write its own)
+    policy_s: float = 0.0
+    done: bool = False  # its row is complete
+
+
 class Worker:
     def __init__(self, policy_name: str, policy_config: dict, protocol: str, video_dir=None,
                  hard_reset: bool = False, render_every_step: bool = False, wid: int = 0,
-                 policy=None):
+                 policy=None, traces_dir=None, record_dir=None):
         from policies import make_policy
 
         self.policy = policy if policy is not None else make_policy(policy_name, policy_config)
@@ -71,6 +91,7 @@ class Worker:
                   f"uses {protocol!r} (step limits, wait steps, replan); pass --protocol {served} "
                   "to evaluate it as it was trained", file=sys.stderr)
         self.video_dir = video_dir
+        self.traces_dir, self.record_dir = traces_dir, record_dir  # None: not written
         self.hard_reset = hard_reset
         self.render_every_step = render_every_step
         self.wid = wid
@@ -141,18 +162,17 @@ class Worker:
                     raise EpisodeError("perturb", f"{type(e).__name__}: {e}") from e
         return scene
 
-    def start(self, spec: EpisodeSpec, attempt: int, slot: int = 0) -> dict:
-        """Build what the episode needs; returns its slot state (row, generator, first obs)."""
+    def start(self, spec: EpisodeSpec, attempt: int, slot: int = 0) -> EpisodeState:
+        """Build what the episode needs; returns its state (row, generator, first obs)."""
         from bench.execution.episode import episode_steps
 
         row = base_row(spec)
         row.update(attempt=attempt, protocol=self.protocol, worker=self.wid)
-        st = {"spec": spec, "row": row, "slot": slot, "t0": time.perf_counter(), "gen": None,
-              "obs": None, "recorder": None, "scene": None, "policy_s": 0.0, "done": False}
+        st = EpisodeState(spec, row, slot)
         try:
             perts = self.perturbations(spec)
-            st["scene"] = self.scene_for(spec, perts)
-            env = self.env_for(spec, slot, st["scene"])
+            st.scene = self.scene_for(spec, perts)
+            env = self.env_for(spec, slot, st.scene)
             if perts:
                 row["variant"] = canonical_json({p.name: r for p, r in perts})
                 levels = [p.level(r) for p, r in perts if p.level(r) is not None]
@@ -161,9 +181,14 @@ class Worker:
             if self.video_dir:
                 from bench.sim.video import Recorder
 
-                st["recorder"] = Recorder(self.video_dir, spec)  # never raises: a side output
-            st["gen"] = episode_steps(env, self.policy, spec, self.init_state(spec), perts,
-                                      st["recorder"], strict_chunks=self.strict_chunks)
+                st.recorder = Recorder(self.video_dir, spec)  # never raises: a side output
+            if self.traces_dir or self.record_dir:
+                from bench.sim.traces import EpisodeLog
+
+                st.log = EpisodeLog(spec, self.traces_dir, self.record_dir,  # never raises
+                                    attempt)
+            st.gen = episode_steps(env, self.policy, spec, self.init_state(spec), perts,
+                                   st.recorder, strict_chunks=self.strict_chunks, log=st.log)
             self.advance(st, None)
             if perts:  # after_reset may record what it realised in the scene (placed objects)
                 row["variant"] = canonical_json({p.name: r for p, r in perts})
@@ -171,29 +196,33 @@ class Worker:
             self.fail(st, e)
         return st
 
-    def advance(self, st: dict, chunk) -> None:
-        """Send a chunk (None to start); leaves st["obs"] set while the episode needs actions."""
+    def advance(self, st: EpisodeState, chunk) -> None:
+        """Send a chunk (None to start); leaves ``st.obs`` set while the episode needs actions."""
         try:
-            st["obs"] = next(st["gen"]) if chunk is None else st["gen"].send(chunk)
+            st.obs = next(st.gen) if chunk is None else st.gen.send(chunk)
         except StopIteration as stop:
-            st["obs"] = None
+            st.obs = None
             out = dict(stop.value)
             ended = out.pop("ended", None)
             short = out.pop("short_chunk", None)
             # policy_s: the worker's timing of the calls that answered this episode
-            st["row"].update(out, status="ok", error="", policy_s=round(st["policy_s"], 3))
+            st.row.update(out, status="ok", error="", policy_s=round(st.policy_s, 3))
             if ended:  # a failure the policy caused: counted, and said why
                 kind, why = ended
-                st["row"]["error"] = f"{kind}: {why}"[:500]
-                self.flag(st["row"], kind)
+                st.row["error"] = f"{kind}: {why}"[:500]
+                self.flag(st.row, kind)
                 if kind == "sim_unstable":  # its simulator state is garbage: build it anew
-                    self.drop_env(st["spec"], st["slot"], st.get("scene"))
+                    self.drop_env(st.spec, st.slot, st.scene)
             if short is not None:  # its chunks were shorter than the protocol's replan
-                self.flag(st["row"], "short_chunk")
-            if st["recorder"]:
-                lost = st["recorder"].close(bool(out["success"]))
+                self.flag(st.row, "short_chunk")
+            if st.recorder:
+                lost = st.recorder.close(bool(out["success"]))
                 if lost:  # the episode ran: its row stands, flagged; the video is lost
-                    self.video_lost(st["row"], lost)
+                    self.video_lost(st.row, lost)
+            if st.log:  # written before its row: a row never stands for a missing file
+                from bench.sim.traces import side_lost
+
+                side_lost(st.row, st.log.close(out, st.row["variant"]))
             self.finish(st)
         except (EpisodeError, BenchError) as e:
             self.fail(st, e)
@@ -208,22 +237,25 @@ class Worker:
         cls.flag(row, "video_lost")
         print(f"warning: video of {row['episode_key']} not saved: {why}", file=sys.stderr)
 
-    def fail(self, st: dict, e: Exception) -> None:
+    def fail(self, st: EpisodeState, e: Exception) -> None:
         phase = getattr(e, "phase", "config")
         if phase in ("env_build", "reset", "step", "render", "sim_unstable"):
-            self.drop_env(st["spec"], st["slot"], st.get("scene"))
-        st["obs"] = None
-        st["row"].update(status="error", error=str(e)[:500], success="", steps="",
-                         wall_s=round(time.perf_counter() - st["t0"], 3))
-        if st["recorder"]:
-            st["recorder"].abort()
+            self.drop_env(st.spec, st.slot, st.scene)
+        st.obs = None
+        st.row.update(status="error", error=str(e)[:500], success="", steps="",
+                      wall_s=round(time.perf_counter() - st.t0, 3), end_reason="error",
+                      goal_final="", goal_best="", goal_held="")
+        if st.recorder:
+            st.recorder.abort()
+        if st.log:
+            st.log.abort()
         self.finish(st)
 
     @staticmethod
-    def finish(st: dict) -> None:
-        st["row"]["finished_at"] = finished_at()
-        st["row"]["rss_mb"] = rss_mb()
-        st["done"] = True
+    def finish(st: EpisodeState) -> None:
+        st.row["finished_at"] = finished_at()
+        st.row["rss_mb"] = rss_mb()
+        st.done = True
 
     def run(self, spec: EpisodeSpec, attempt: int = 1) -> dict:
         return self.run_batch([(spec, attempt)])[0]
@@ -245,15 +277,15 @@ class Worker:
 
         def ended():
             for i, st in enumerate(states):
-                if st["done"] and i not in emitted:
+                if st.done and i not in emitted:
                     emitted.add(i)
-                    yield st["row"]
+                    yield st.row
 
         for slot, (spec, attempt) in enumerate(items):
             states.append(self.start(spec, attempt, slot))
             yield from ended()
         while True:
-            pending = [st for st in states if st["obs"] is not None]
+            pending = [st for st in states if st.obs is not None]
             if not pending:
                 break
             try:
@@ -261,14 +293,19 @@ class Worker:
                     chunks = []
                     for st in pending:
                         tp = time.perf_counter()
-                        chunks.append(_phase("policy", self.policy.act, st["obs"]))
-                        st["policy_s"] += time.perf_counter() - tp
+                        chunks.append(_phase("policy", self.policy.act, st.obs))
+                        dt = time.perf_counter() - tp
+                        st.policy_s += dt
+                        if st.log:
+                            st.log.latency(dt)
                 else:
                     tp = time.perf_counter()
-                    chunks = _phase("policy", self.policy.act_batch, [st["obs"] for st in pending])
+                    chunks = _phase("policy", self.policy.act_batch, [st.obs for st in pending])
                     dt = time.perf_counter() - tp
                     for st in pending:  # each waited for the whole batched call
-                        st["policy_s"] += dt
+                        st.policy_s += dt
+                        if st.log:
+                            st.log.latency(dt)
                     try:  # a list of chunks, or an array [K, H, 7]
                         n = len(chunks)
                     except TypeError:
@@ -324,9 +361,12 @@ def _worker_main(wid: int, args: dict, inbox, outbox) -> None:
     die_with_parent(args.get("parent_pid"))
     os.environ.update(args.get("env", {}))
     try:
+        factory = args.get("policy_factory")  # a live policy's (bench.execution.inprocess)
         worker = Worker(args["policy"], args["policy_config"], args["protocol"],
                         args.get("video_dir"), args.get("hard_reset", False),
-                        args.get("render_every_step", False), wid)
+                        args.get("render_every_step", False), wid,
+                        policy=factory() if factory is not None else None,
+                        traces_dir=args.get("traces_dir"), record_dir=args.get("record_dir"))
     except BenchError as e:
         outbox.send(("fatal", wid, str(e)))
         return
