@@ -35,11 +35,16 @@ class OutsideReads:
                 a == str(d.resolve()) or a.startswith(str(d.resolve()) + "/")
                 for a in self.allowed)))
         self.seen: list[str] = []
+        #: BENCH_TEST_STRICT_READS=1 also fails a read anywhere else outside the allowed roots
+        #: (a user's machine has system files of its own: off by default)
+        self.strict = os.environ.get("BENCH_TEST_STRICT_READS") == "1"
 
     def ok(self, path: str) -> bool:
         if any(path == b or path.startswith(b + "/") for b in self.beside):
             return False  # a folder beside the checkout, even where that is under /tmp
-        return any(path == a or path.startswith(a.rstrip("/") + "/") for a in self.allowed)
+        if self.strict:
+            return any(path == a or path.startswith(a.rstrip("/") + "/") for a in self.allowed)
+        return True
 
     def hook(self, event, args):
         if event != "open" or not args or not isinstance(args[0], (str, bytes, os.PathLike)):

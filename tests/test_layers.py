@@ -172,11 +172,15 @@ def test_opening_a_file_beside_the_repo_fails_the_test():
     from tests.guard import OUTSIDE
 
     start = len(OUTSIDE.seen)
-    outside = Path("/") / "a-folder-no-checkout-has" / "notes.md"
+    beside = OUTSIDE.beside[0] if OUTSIDE.beside else None
+    outside = Path(beside or "/a-folder-no-checkout-has") / "no-such-notes.md"
+    strict, OUTSIDE.strict = OUTSIDE.strict, True
     try:
         open(outside)
     except OSError:
         pass
+    finally:
+        OUTSIDE.strict = strict
     assert OUTSIDE.seen[start:] == [str(outside)]
     del OUTSIDE.seen[start:]  # this one was on purpose
     # every folder beside the checkout is out of bounds, also where /tmp holds the checkout
